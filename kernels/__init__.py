@@ -1,0 +1,1 @@
+"""Warp kernels (installed as ``smdjax.kernels``); imported only by the Newton backend."""

@@ -1,0 +1,1 @@
+"""Placeholder package created by the layout; filled by its issue."""

@@ -1,0 +1,161 @@
+"""Backend-neutral scene description and the rollout protocol every simulator backend implements.
+
+A *scene* is static data (numpy arrays, floats): one deformable cloth, one kinematic rigid body
+held by robot B, a set of cloth particles held by robot A, and physics options. A backend turns
+it into a :class:`Rollout`: a pure JAX function
+
+    rollout(state, rigid_poses, grasp_targets) -> (final_state, particle_trajectory)
+
+that is jit-able and differentiable with ``jax.grad`` with respect to ``rigid_poses`` (and the
+other array inputs). ``B`` independent worlds run side by side: every array carries a leading
+world axis. The Newton backend (:mod:`smdjax.sim.newton`) and the MJX backend
+(:mod:`smdjax.sim.mjx`) both implement this; nothing outside them sees simulator objects.
+
+Shapes (``B`` worlds, ``P`` particles, ``F`` frames, ``G`` grasped particles):
+
+* ``SimState.particle_q``, ``SimState.particle_qd``: ``(B, P, 3)`` [m], [m/s].
+* ``rigid_poses``: ``(B, F + 1, 7)`` poses of the rigid body at frame boundaries (see
+  :mod:`smdjax.geometry` for the pose layout); the backend interpolates inside a frame.
+* ``grasp_targets``: ``(B, F + 1, G, 3)`` [m] targets of the grasped particles.
+* ``particle_trajectory``: ``(B, F + 1, P, 3)`` [m], the particle positions at frame boundaries
+  (index 0 is the input state).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol, runtime_checkable
+
+import jax
+import numpy as np
+
+
+class SimulationError(RuntimeError):
+    """A rollout blew up (NaN, runaway velocity, particles far outside the scene)."""
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SimState:
+    """Dynamic state of the deformable: ``particle_q``, ``particle_qd`` ``(B, P, 3)`` [m], [m/s]."""
+
+    particle_q: jax.Array
+    particle_qd: jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ClothSpec:
+    """A triangle-mesh cloth simulated as particles + FEM triangles + bending edges.
+
+    Attributes:
+      vertices: ``(P, 3)`` rest and initial positions [m], world frame.
+      faces: ``(F, 3)`` int triangle indices.
+      particle_mass: mass of each particle [kg].
+      particle_radius: contact radius of a particle [m].
+      stretch_stiffness: FEM triangle stiffness ``tri_ke`` / ``tri_ka`` [N/m].
+      stretch_damping: FEM triangle damping ``tri_kd`` [N s/m].
+      bend_stiffness: bending edge stiffness ``edge_ke`` [N m/rad].
+      bend_damping: bending damping ``edge_kd``.
+      seams: ``(S, 2)`` int pairs of particles joined by stiff springs (stitched layers).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    particle_mass: float = 0.002
+    particle_radius: float = 0.006
+    stretch_stiffness: float = 60.0
+    stretch_damping: float = 0.05
+    bend_stiffness: float = 1e-3
+    bend_damping: float = 1e-4
+    seams: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int32))
+
+    @property
+    def num_particles(self) -> int:
+        return int(self.vertices.shape[0])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RigidSpec:
+    """A kinematic rigid body: collision primitives and surface samples in the body frame.
+
+    Attributes:
+      capsules: ``(C, 7)`` rows ``[ax, ay, az, bx, by, bz, radius]`` [m]: segment end points and
+        radius, body frame.
+      boxes: ``(K, 10)`` rows ``[cx, cy, cz, qx, qy, qz, qw, hx, hy, hz]``: box centre [m],
+        orientation (xyzw) and half extents [m], body frame.
+      surface_points: ``(N, 3)`` [m] samples of the surface (keypoints, observation, success).
+      mesh_vertices, mesh_faces: a triangle mesh of the body for rendering and depth cameras.
+    """
+
+    capsules: np.ndarray
+    boxes: np.ndarray
+    surface_points: np.ndarray
+    mesh_vertices: np.ndarray
+    mesh_faces: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SceneSpec:
+    """Everything a backend needs to simulate one world (replicated ``B`` times).
+
+    Attributes:
+      cloth: the deformable.
+      rigid: the kinematic rigid body (robot B's tool).
+      grasp_indices: ``(G,)`` particles held by robot A (driven to ``grasp_targets`` by stiff
+        springs so gradients stay well defined).
+      frame_dt: time of one frame [s]; substeps: integrator substeps per frame.
+      gravity: [m/s^2] along -z.
+      ground_height: z of the table plane [m].
+      contact_stiffness: particle-rigid and particle-ground normal stiffness [N/m].
+      contact_damping: normal damping [N s/m].
+      friction: Coulomb coefficient; friction_stiffness: regularised friction slope [N s/m].
+      grasp_stiffness: spring stiffness pulling grasped particles to their targets [N/m].
+      max_speed: velocity above which a particle counts as blown up [m/s].
+      max_extent: distance from the origin beyond which a particle counts as blown up [m].
+    """
+
+    cloth: ClothSpec
+    rigid: RigidSpec
+    grasp_indices: np.ndarray
+    frame_dt: float = 1.0 / 30.0
+    substeps: int = 16
+    gravity: float = 9.81
+    ground_height: float = 0.0
+    contact_stiffness: float = 400.0
+    contact_damping: float = 0.5
+    friction: float = 0.4
+    friction_stiffness: float = 0.5
+    grasp_stiffness: float = 60.0
+    max_speed: float = 20.0
+    max_extent: float = 10.0
+
+    @property
+    def substep_dt(self) -> float:
+        return self.frame_dt / self.substeps
+
+
+@runtime_checkable
+class Rollout(Protocol):
+    """A differentiable, batched rollout of one scene (see module docstring for shapes)."""
+
+    scene: SceneSpec
+    num_worlds: int
+    num_frames: int
+
+    def initial_state(self) -> SimState:
+        """The scene's initial state replicated over the ``B`` worlds."""
+
+    def __call__(
+        self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array
+    ) -> tuple[SimState, jax.Array]:
+        """Run ``num_frames`` frames; returns ``(final_state, particle_trajectory)``."""
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """Factory of rollouts; registered by name in :mod:`smdjax.sim`."""
+
+    name: str
+
+    def make_rollout(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> Rollout:
+        """Build (and compile) a rollout for ``num_worlds`` copies of ``scene``."""
