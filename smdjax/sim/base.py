@@ -16,7 +16,8 @@ Shapes (``B`` worlds, ``P`` particles, ``F`` frames, ``G`` grasped particles):
 * ``SimState.particle_q``, ``SimState.particle_qd``: ``(B, P, 3)`` [m], [m/s].
 * ``rigid_poses``: ``(B, F + 1, 7)`` poses of the rigid body at frame boundaries (see
   :mod:`smdjax.geometry` for the pose layout); the backend interpolates inside a frame.
-* ``grasp_targets``: ``(B, F + 1, G, 3)`` [m] targets of the grasped particles.
+* ``grasp_targets``: ``(B, F + 1, G, 4)``: ``[x, y, z]`` [m] target of each grasped particle and
+  a hold weight in ``[0, 1]`` (1 = held by the gripper, 0 = released).
 * ``particle_trajectory``: ``(B, F + 1, P, 3)`` [m], the particle positions at frame boundaries
   (index 0 is the input state).
 """
@@ -112,6 +113,10 @@ class SceneSpec:
       grasp_stiffness: spring stiffness pulling grasped particles to their targets [N/m].
       max_speed: velocity above which a particle counts as blown up [m/s].
       max_extent: distance from the origin beyond which a particle counts as blown up [m].
+      loose_particles: ``(L, 3)`` [m] initial positions of free particles that are not part of the
+        cloth (peanuts); appended after the cloth particles, they collide with each other, the
+        rigid body, the cloth and the ground.
+      loose_radius: [m]; loose_mass: [kg] per loose particle.
     """
 
     cloth: ClothSpec
@@ -128,6 +133,14 @@ class SceneSpec:
     grasp_stiffness: float = 60.0
     max_speed: float = 20.0
     max_extent: float = 10.0
+    loose_particles: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    loose_radius: float = 0.01
+    loose_mass: float = 0.003
+
+    @property
+    def num_particles(self) -> int:
+        """Cloth particles followed by loose particles."""
+        return self.cloth.num_particles + int(self.loose_particles.shape[0])
 
     @property
     def substep_dt(self) -> float:
