@@ -555,6 +555,16 @@ def test_demonstration_tiles(tmp_path):
         annotate.tile_demonstration_frames([])
 
 
+def test_planner_images_put_the_annotated_image_first(keypoints):
+    frames = [[keypoints.rigid_points, keypoints.deformable_points]] * 2
+    annotated, tiles = annotate.planner_images(
+        keypoints, demonstration_frames=frames, image_size_px=IMAGE_SIZE_PX, tile_size_px=TILE_SIZE_PX
+    )
+    assert _png_size(annotated) == IMAGE_SIZE_PX
+    assert _png_size(tiles) == (2 * TILE_SIZE_PX[0], TILE_SIZE_PX[1])
+    assert len(annotate.planner_images(keypoints, image_size_px=IMAGE_SIZE_PX)) == 1
+
+
 def test_projection_is_an_orthonormal_oblique_view():
     right, up, toward_camera = annotate.view_basis()
     basis = np.stack([right, up, toward_camera])

@@ -237,3 +237,18 @@ def write_png(png: bytes, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(png)
     return path
+
+
+def planner_images(
+    keypoints: AnnotatedKeypoints,
+    background_clouds: Sequence[np.ndarray] = (),
+    demonstration_frames: Sequence[Sequence[np.ndarray]] = (),
+    image_size_px: tuple[int, int] = DEFAULT_IMAGE_SIZE_PX,
+    tile_size_px: tuple[int, int] = DEFAULT_TILE_SIZE_PX,
+) -> list[bytes]:
+    """The images a planner receives, in the order the prompt describes them: the annotated
+    keypoint image first, then (if any frames are given) one PNG tiling the demonstration frames."""
+    images = [render_annotated_keypoints(keypoints, background_clouds, image_size_px)]
+    if demonstration_frames:
+        images.append(tile_demonstration_frames(demonstration_frames, tile_size_px))
+    return images
