@@ -203,6 +203,7 @@ def test_output_template_is_valid_json_and_parses():
         ("I cannot see the image.", "not JSON"),
         ("", "empty"),
         ('```json\n{"stages": [ {"name": \n```', "not JSON"),
+        ('```json\n{"stages": [{"params": {"height_m": 0.1}}, \n```', "invalid JSON"),
         (json.dumps({"plan": []}), "no 'stages' list"),
         (json.dumps({"stages": []}), "no stages"),
         (json.dumps({"stages": "lift then insert"}), "must be a list"),

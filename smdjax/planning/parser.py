@@ -54,30 +54,57 @@ def _shorten(text: str) -> str:
     return text if len(text) <= _MAX_QUOTED_CHARS else text[:_MAX_QUOTED_CHARS] + "..."
 
 
-def extract_json(reply_text: str):
-    """The first JSON object (or array) in ``reply_text``.
+def _looks_like_plan(value) -> bool:
+    if isinstance(value, dict):
+        return "stages" in value
+    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
 
-    Looks inside Markdown code fences first (```json ... ``` preferred), then scans the raw text for
-    the first ``{`` or ``[`` that starts a valid JSON value.
+
+def extract_json(reply_text: str):
+    """The plan's JSON value in ``reply_text``.
+
+    Looks inside Markdown code fences first (```json ... ``` preferred), then in the raw text. The
+    first decoded object with a ``"stages"`` key (or list of stage objects) wins; otherwise the first
+    top-level JSON object is returned (the caller then reports what is missing).
 
     Raises:
-      PlanParseError: no JSON value could be decoded.
+      PlanParseError: no JSON object could be decoded (the message quotes the first JSON syntax
+        error when the reply tried to hold one).
     """
     if not isinstance(reply_text, str) or not reply_text.strip():
         raise PlanParseError("the reply is empty; expected a JSON object with a 'stages' list")
     decoder = json.JSONDecoder()
     fenced = sorted(_FENCE.findall(reply_text), key=lambda m: m[0].lower() != "json")
     candidates = [body for _, body in fenced] + [reply_text]
+    first_syntax_error: json.JSONDecodeError | None = None
+    fallback = None
     for text in candidates:
-        for start, char in enumerate(text):
-            if char not in "{[":
-                continue
+        index = 0
+        while True:
+            starts = [i for i in (text.find("{", index), text.find("[", index)) if i >= 0]
+            if not starts:
+                break
+            start = min(starts)
             try:
-                value, _ = decoder.raw_decode(text, start)
-            except json.JSONDecodeError:
+                value, end = decoder.raw_decode(text, start)
+            except json.JSONDecodeError as error:
+                if first_syntax_error is None and text[start] == "{":
+                    first_syntax_error = error
+                index = start + 1
                 continue
-            if isinstance(value, (dict, list)):
+            if _looks_like_plan(value):
                 return value
+            if fallback is None and first_syntax_error is None and isinstance(value, dict):
+                fallback = value
+            index = end
+    if fallback is not None:
+        return fallback
+    if first_syntax_error is not None:
+        error = first_syntax_error
+        raise PlanParseError(
+            f"the reply is not JSON: invalid JSON ({error.msg} at line {error.lineno} column {error.colno}); "
+            "reply with one valid JSON object following the output template"
+        )
     raise PlanParseError(
         f"the reply is not JSON: no JSON object could be decoded from {_shorten(reply_text)!r}; "
         "reply with one JSON object following the output template"
