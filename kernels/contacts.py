@@ -1,0 +1,239 @@
+"""Warp kernels of the Newton backend: particle contacts with a kinematic rigid body and the table,
+robot-A grasp springs, and trajectory bookkeeping.
+
+Why our own contact kernel instead of Newton's collision pipeline: the rigid body is *kinematic*
+(its pose is an input, not a simulated state), so its pose must enter the force computation
+directly as a differentiable input array. Writing the pose into ``State.body_q`` every substep
+would overwrite an array the tape already recorded, which double-counts gradients in reverse mode.
+Here every force is a smooth (piecewise-C1) function of particle state and pose, and the adjoint
+kernels Warp generates give exact gradients.
+
+Layout: ``B`` worlds of ``P`` particles each, stored contiguously (world ``w`` owns particles
+``[w P, (w + 1) P)``). Poses are ``wp.transform`` (p, q xyzw), one per world per frame boundary:
+``poses[w * (F + 1) + f]``.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+CAPSULE_ROW = 7  # ax ay az bx by bz radius
+BOX_ROW = 10  # cx cy cz qx qy qz qw hx hy hz
+
+
+@wp.func
+def interpolate_transform(a: wp.transform, b: wp.transform, alpha: float):
+    """Linear position, normalised-lerp rotation (shortest arc) between two transforms."""
+    pa = wp.transform_get_translation(a)
+    pb = wp.transform_get_translation(b)
+    qa = wp.transform_get_rotation(a)
+    qb = wp.transform_get_rotation(b)
+    if wp.dot(qa, qb) < 0.0:
+        qb = -qb
+    q = wp.normalize(qa * (1.0 - alpha) + qb * alpha)
+    return wp.transform(pa * (1.0 - alpha) + pb * alpha, q)
+
+
+@wp.func
+def capsule_distance(x: wp.vec3, a: wp.vec3, b: wp.vec3, radius: float):
+    """Signed distance of point x to a capsule and the outward unit normal (body frame)."""
+    ab = b - a
+    t = wp.clamp(wp.dot(x - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-12), 0.0, 1.0)
+    closest = a + ab * t
+    d = x - closest
+    dist = wp.length(d)
+    n = wp.vec3(0.0, 0.0, 1.0)
+    if dist > 1.0e-9:
+        n = d / dist
+    return dist - radius, n
+
+
+@wp.func
+def box_distance(x: wp.vec3, center: wp.vec3, rot: wp.quat, half: wp.vec3):
+    """Signed distance of point x to an oriented box and its outward normal (body frame)."""
+    local = wp.quat_rotate_inv(rot, x - center)
+    q = wp.vec3(wp.abs(local[0]) - half[0], wp.abs(local[1]) - half[1], wp.abs(local[2]) - half[2])
+    outside = wp.vec3(wp.max(q[0], 0.0), wp.max(q[1], 0.0), wp.max(q[2], 0.0))
+    out_len = wp.length(outside)
+    n_local = wp.vec3(0.0, 0.0, 1.0)
+    dist = float(0.0)
+    if out_len > 1.0e-9:
+        dist = out_len
+        n_local = wp.vec3(
+            wp.sign(local[0]) * outside[0], wp.sign(local[1]) * outside[1], wp.sign(local[2]) * outside[2]
+        ) / out_len
+    else:
+        # inside: push out through the nearest face
+        dist = wp.max(q[0], wp.max(q[1], q[2]))
+        if q[0] >= q[1] and q[0] >= q[2]:
+            n_local = wp.vec3(wp.sign(local[0]), 0.0, 0.0)
+        elif q[1] >= q[2]:
+            n_local = wp.vec3(0.0, wp.sign(local[1]), 0.0)
+        else:
+            n_local = wp.vec3(0.0, 0.0, wp.sign(local[2]))
+    return dist, wp.quat_rotate(rot, n_local)
+
+
+@wp.func
+def penalty_force(
+    penetration: float,
+    normal: wp.vec3,
+    rel_vel: wp.vec3,
+    ke: float,
+    kd: float,
+    mu: float,
+    kf: float,
+):
+    """Normal spring-damper plus regularised Coulomb friction for a penetrating particle."""
+    vn = wp.dot(rel_vel, normal)
+    # symmetric damping keeps resting contacts critically damped, so adjoints do not grow
+    fn = ke * penetration - kd * vn
+    fn = wp.max(fn, 0.0)
+    vt = rel_vel - normal * vn
+    vt_len = wp.length(vt)
+    ft = wp.vec3(0.0)
+    if vt_len > 1.0e-9:
+        ft = -vt / vt_len * wp.min(kf * vt_len, mu * fn)
+    return normal * fn + ft
+
+
+@wp.func
+def body_pose_at(poses: wp.array[wp.transform], world: int, frames_plus_one: int, frame: int, alpha: float):
+    base = world * frames_plus_one + frame
+    return poses[base], poses[base + 1], interpolate_transform(poses[base], poses[base + 1], alpha)
+
+
+@wp.kernel
+def ground_contact(
+    particle_q: wp.array[wp.vec3],
+    particle_qd: wp.array[wp.vec3],
+    particle_radius: wp.array[float],
+    ground_height: float,
+    ke: float,
+    kd: float,
+    mu: float,
+    kf: float,
+    particle_f: wp.array[wp.vec3],
+):
+    """Penalty contact of every particle with the static table plane z = ground_height."""
+    tid = wp.tid()
+    x = particle_q[tid]
+    pen = ground_height + particle_radius[tid] - x[2]
+    if pen > 0.0:
+        wp.atomic_add(particle_f, tid, penalty_force(pen, wp.vec3(0.0, 0.0, 1.0), particle_qd[tid], ke, kd, mu, kf))
+
+
+# Rigid contacts are launched on a 2D grid (particle, primitive) so no kernel has a loop:
+# Warp's reverse mode does not support state carried across iterations of dynamic loops.
+@wp.kernel
+def capsule_contact(
+    particle_q: wp.array[wp.vec3],
+    particle_qd: wp.array[wp.vec3],
+    particle_radius: wp.array[float],
+    poses: wp.array[wp.transform],
+    capsules: wp.array2d[float],
+    particles_per_world: int,
+    frames_plus_one: int,
+    frame: int,
+    alpha: float,
+    frame_dt: float,
+    ke: float,
+    kd: float,
+    mu: float,
+    kf: float,
+    particle_f: wp.array[wp.vec3],
+):
+    """Penalty contact between particles and one capsule of the kinematic body (per thread pair)."""
+    tid, c = wp.tid()
+    world = tid / particles_per_world
+    x = particle_q[tid]
+    pose_a, pose_b, pose = body_pose_at(poses, world, frames_plus_one, frame, alpha)
+    x_body = wp.transform_point(wp.transform_inverse(pose), x)
+    a = wp.vec3(capsules[c, 0], capsules[c, 1], capsules[c, 2])
+    b = wp.vec3(capsules[c, 3], capsules[c, 4], capsules[c, 5])
+    dist, n_body = capsule_distance(x_body, a, b, capsules[c, 6])
+    pen = particle_radius[tid] - dist
+    if pen > 0.0:
+        # velocity of the body point under the particle, from the frame's pose change
+        body_vel = (wp.transform_point(pose_b, x_body) - wp.transform_point(pose_a, x_body)) / frame_dt
+        normal = wp.quat_rotate(wp.transform_get_rotation(pose), n_body)
+        wp.atomic_add(particle_f, tid, penalty_force(pen, normal, particle_qd[tid] - body_vel, ke, kd, mu, kf))
+
+
+@wp.kernel
+def box_contact(
+    particle_q: wp.array[wp.vec3],
+    particle_qd: wp.array[wp.vec3],
+    particle_radius: wp.array[float],
+    poses: wp.array[wp.transform],
+    boxes: wp.array2d[float],
+    particles_per_world: int,
+    frames_plus_one: int,
+    frame: int,
+    alpha: float,
+    frame_dt: float,
+    ke: float,
+    kd: float,
+    mu: float,
+    kf: float,
+    particle_f: wp.array[wp.vec3],
+):
+    """Penalty contact between particles and one box of the kinematic body (per thread pair)."""
+    tid, k = wp.tid()
+    world = tid / particles_per_world
+    x = particle_q[tid]
+    pose_a, pose_b, pose = body_pose_at(poses, world, frames_plus_one, frame, alpha)
+    x_body = wp.transform_point(wp.transform_inverse(pose), x)
+    center = wp.vec3(boxes[k, 0], boxes[k, 1], boxes[k, 2])
+    q = wp.quat(boxes[k, 3], boxes[k, 4], boxes[k, 5], boxes[k, 6])
+    half = wp.vec3(boxes[k, 7], boxes[k, 8], boxes[k, 9])
+    dist, n_body = box_distance(x_body, center, q, half)
+    pen = particle_radius[tid] - dist
+    if pen > 0.0:
+        body_vel = (wp.transform_point(pose_b, x_body) - wp.transform_point(pose_a, x_body)) / frame_dt
+        normal = wp.quat_rotate(wp.transform_get_rotation(pose), n_body)
+        wp.atomic_add(particle_f, tid, penalty_force(pen, normal, particle_qd[tid] - body_vel, ke, kd, mu, kf))
+
+
+@wp.kernel
+def grasp_springs(
+    particle_q: wp.array[wp.vec3],
+    particle_qd: wp.array[wp.vec3],
+    grasp_index: wp.array[int],
+    targets: wp.array[wp.vec4],
+    grasps_per_world: int,
+    particles_per_world: int,
+    frames_plus_one: int,
+    frame: int,
+    alpha: float,
+    ke: float,
+    kd: float,
+    particle_f: wp.array[wp.vec3],
+):
+    """Robot A's grip: a spring-damper (scaled by the hold weight) from each held particle to its target."""
+    tid = wp.tid()
+    world = tid / grasps_per_world
+    g = tid - world * grasps_per_world
+    p = world * particles_per_world + grasp_index[g]
+    ta = targets[(world * frames_plus_one + frame) * grasps_per_world + g]
+    tb = targets[(world * frames_plus_one + frame + 1) * grasps_per_world + g]
+    t = ta * (1.0 - alpha) + tb * alpha
+    weight = wp.clamp(t[3], 0.0, 1.0)
+    target = wp.vec3(t[0], t[1], t[2])
+    f = (ke * (target - particle_q[p]) - kd * particle_qd[p]) * weight
+    wp.atomic_add(particle_f, p, f)
+
+
+@wp.kernel
+def copy_frame(
+    src: wp.array[wp.vec3],
+    particles_per_world: int,
+    frames_plus_one: int,
+    frame: int,
+    dst: wp.array[wp.vec3],
+):
+    """Write one frame of all worlds into a ``(B, F + 1, P)`` trajectory buffer (flattened)."""
+    tid = wp.tid()
+    world = tid / particles_per_world
+    p = tid - world * particles_per_world
+    dst[(world * frames_plus_one + frame) * particles_per_world + p] = src[tid]

@@ -1,0 +1,436 @@
+"""MuJoCo MJX backend: the rollout protocol of :mod:`smdjax.sim.base` in pure JAX.
+
+MJX's JAX implementation has no flex (deformable) support, so the scene is built as MuJoCo
+models were before flex existed:
+
+* **Cloth** particles: one body each, three slide joints (x, y, z) and a sphere geom of
+  ``cloth.particle_radius``. Cloth edges become spatial tendons between particle sites with
+  ``stiffness = cloth.stretch_stiffness`` [N/m], ``damping = cloth.stretch_damping`` [N s/m] and
+  an explicit ``springlength`` (the rest length). Bending: a tendon across every interior edge
+  (between the two opposite vertices) with stiffness ``bend_stiffness / L^2`` [N/m] (the
+  small-angle equivalent of a hinge spring of ``bend_stiffness`` [N m/rad] over length ``L``).
+  Seams: tendons of stiffness ``SEAM_STIFFNESS_FACTOR * stretch_stiffness`` at their initial
+  length. Cloth-cloth contacts are switched off with contype/conaffinity (MJX allocates a contact
+  for every allowed geom pair, so they would grow as P^2).
+* **Loose particles** (peanuts): spheres with three slide joints (translational free bodies;
+  rotation is not modelled, so :class:`~smdjax.sim.base.SimState` is the whole state). They
+  collide with each other, the cloth, the rigid body and the ground.
+* **Kinematic rigid body**: one mocap body with the scene's capsule and box geoms, posed at every
+  substep from ``rigid_poses`` (linear in position, geodesic in rotation, reaching the frame's end
+  pose at its last substep).
+* **Grasp**: each grasped particle feels ``w * (k (target - x) - c v)`` through ``qfrc_applied``
+  with ``k = scene.grasp_stiffness`` [N/m], ``c = GRASP_DAMPING_RATIO * 2 sqrt(k m)`` and the
+  hold weight ``w`` in [0, 1]; targets and weights are linear across a frame's substeps.
+* **Contacts** are MuJoCo soft constraints. By default ``solref = (-k/m, -c/m)`` with
+  ``k = scene.contact_stiffness``, ``c = scene.contact_damping`` and ``m = particle_mass`` (the
+  "direct" form: reference acceleration ``-k/m r - c/m v``), friction ``scene.friction``.
+
+Reverse mode: every substep runs :func:`smdjax.sim.mjx_solver.step` (fixed solver iteration
+count instead of MJX's ``while_loop``) inside ``jax.checkpoint``; substeps and frames are
+``lax.scan`` loops, worlds are ``vmap``-ed, and the whole rollout is jitted once per
+``(scene, num_worlds, num_frames)``. Only ``(qpos, qvel, qacc_warmstart)`` is carried between
+substeps, so reverse-mode memory is ``O(F * substeps * P)``, not the full MJX ``Data``.
+
+Limits: :data:`MAX_PARTICLES` particles and :data:`MAX_CONTACT_PAIRS` candidate contact pairs per
+world (measured on CPU: 6x6 cloth ~3.3 ms a step, 10x10 ~25 ms); beyond them
+:func:`build_mjcf` raises :class:`MjxSceneTooLarge`. Use the Newton backend for large cloths.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import geometry
+from .base import SceneSpec, SimState, SimulationError
+
+# ---------------------------------------------------------------------------------------------
+# Named constants
+# ---------------------------------------------------------------------------------------------
+#: Most particles (cloth + loose) one MJX world may hold.
+MAX_PARTICLES = 256
+#: Most candidate contact pairs (MJX has no broadphase: every allowed pair is evaluated).
+MAX_CONTACT_PAIRS = 4096
+#: Seam tendon stiffness relative to ``cloth.stretch_stiffness``.
+SEAM_STIFFNESS_FACTOR = 5.0
+#: Damping of the grasp spring as a fraction of critical damping ``2 sqrt(k m)``.
+GRASP_DAMPING_RATIO = 0.5
+#: MuJoCo contact impedance ``solimp = (d0, dwidth, width [m])``.
+CONTACT_SOLIMP = (0.9, 0.95, 0.001)
+#: Contact-geom bit masks: cloth particles, loose particles, static/kinematic geoms.
+_CLOTH_CONTYPE, _CLOTH_CONAFF = 1, 4
+_LOOSE_CONTYPE, _LOOSE_CONAFF = 5, 5
+_WORLD_CONTYPE, _WORLD_CONAFF = 0, 1
+
+
+class MjxSceneTooLarge(ValueError):
+    """The scene exceeds what the MJX backend handles (see :data:`MAX_PARTICLES`)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MjxOptions:
+    """Static (hashable) options of the MJX backend.
+
+    Attributes:
+      solver: ``"newton"`` or ``"cg"`` (MuJoCo constraint solver).
+      solver_iterations: fixed solver iteration count (reverse mode needs it fixed).
+      ls_iterations: line-search iterations per solver iteration.
+      contact_solref: ``None`` to derive ``(-k/m, -c/m)`` from the scene, else a MuJoCo ``solref``
+        pair (for instance ``(0.02, 1.0)``: time constant [s], damping ratio; smoother gradients).
+      cone: ``"pyramidal"`` or ``"elliptic"`` friction cone.
+      integrator: ``"Euler"`` or ``"implicitfast"`` (MJCF spelling).
+      max_particles, max_contact_pairs: the size limits (see module docstring).
+    """
+
+    solver: str = "newton"
+    solver_iterations: int = 8
+    ls_iterations: int = 8
+    contact_solref: tuple[float, float] | None = None
+    cone: str = "pyramidal"
+    integrator: str = "Euler"
+    max_particles: int = MAX_PARTICLES
+    max_contact_pairs: int = MAX_CONTACT_PAIRS
+
+
+# ---------------------------------------------------------------------------------------------
+# Scene -> MJCF
+# ---------------------------------------------------------------------------------------------
+def _fmt(values) -> str:
+    return " ".join(f"{float(v):.9g}" for v in np.ravel(values))
+
+
+def cloth_springs(scene: SceneSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Spring network of the cloth.
+
+    Returns:
+      ``(pairs (S, 2) int, rest_length (S,) [m], stiffness (S,) [N/m], damping (S,) [N s/m])``:
+      stretch springs on every mesh edge, bending springs across interior edges, seam springs.
+    """
+    cloth = scene.cloth
+    x = np.asarray(cloth.vertices, np.float64)
+    faces = np.asarray(cloth.faces, np.int64).reshape(-1, 3)
+    edge_opposite: dict[tuple[int, int], list[int]] = {}
+    for tri in faces:
+        for k in range(3):
+            a, b, c = int(tri[k]), int(tri[(k + 1) % 3]), int(tri[(k + 2) % 3])
+            edge_opposite.setdefault((min(a, b), max(a, b)), []).append(c)
+    stretch = np.array(sorted(edge_opposite), np.int64).reshape(-1, 2)
+    bend = np.array(
+        [sorted(opp[:2]) for opp in edge_opposite.values() if len(opp) >= 2 and opp[0] != opp[1]], np.int64
+    ).reshape(-1, 2)
+    seams = np.asarray(cloth.seams, np.int64).reshape(-1, 2)
+    pairs = np.concatenate([stretch, bend, seams], axis=0)
+    rest = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=-1) if len(pairs) else np.zeros(0)
+    stiffness = np.concatenate(
+        [
+            np.full(len(stretch), cloth.stretch_stiffness),
+            cloth.bend_stiffness / np.maximum(rest[len(stretch) : len(stretch) + len(bend)], 1e-6) ** 2,
+            np.full(len(seams), SEAM_STIFFNESS_FACTOR * cloth.stretch_stiffness),
+        ]
+    )
+    damping = np.concatenate(
+        [
+            np.full(len(stretch), cloth.stretch_damping),
+            np.full(len(bend), cloth.bend_damping),
+            np.full(len(seams), cloth.stretch_damping),
+        ]
+    )
+    return pairs, rest, stiffness, damping
+
+
+def contact_pair_count(scene: SceneSpec) -> int:
+    """Candidate contact pairs MJX evaluates each substep (ground and rigid geoms included)."""
+    n_cloth = scene.cloth.num_particles
+    n_loose = int(np.asarray(scene.loose_particles).reshape(-1, 3).shape[0])
+    n_world = 1 + len(np.asarray(scene.rigid.capsules).reshape(-1, 7)) + len(
+        np.asarray(scene.rigid.boxes).reshape(-1, 10)
+    )
+    return n_cloth * n_world + n_loose * (n_world + n_cloth) + n_loose * (n_loose - 1) // 2
+
+
+def check_scene_size(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> None:
+    """Raise :class:`MjxSceneTooLarge` if ``scene`` exceeds the MJX backend's limits."""
+    if scene.num_particles > options.max_particles:
+        raise MjxSceneTooLarge(
+            f"MJX backend: scene has {scene.num_particles} particles, the limit is "
+            f"{options.max_particles} (each particle is a MuJoCo body with 3 dofs; cost grows "
+            "faster than linearly). Lower the cloth resolution or use sim.backend=newton."
+        )
+    pairs = contact_pair_count(scene)
+    if pairs > options.max_contact_pairs:
+        raise MjxSceneTooLarge(
+            f"MJX backend: scene needs {pairs} candidate contact pairs, the limit is "
+            f"{options.max_contact_pairs} (MJX has no broadphase). Use fewer loose particles or "
+            "sim.backend=newton."
+        )
+
+
+def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
+    """MJCF text of one world of ``scene`` (see module docstring for the mapping)."""
+    check_scene_size(scene, options)
+    cloth = scene.cloth
+    verts = np.asarray(cloth.vertices, np.float64).reshape(-1, 3)
+    loose = np.asarray(scene.loose_particles, np.float64).reshape(-1, 3)
+    if options.contact_solref is None:
+        solref = (-scene.contact_stiffness / cloth.particle_mass, -scene.contact_damping / cloth.particle_mass)
+        loose_solref = (-scene.contact_stiffness / scene.loose_mass, -scene.contact_damping / scene.loose_mass)
+    else:
+        solref = loose_solref = tuple(options.contact_solref)
+    friction = f"{scene.friction:.6g} 0.005 0.0001"
+    solimp = _fmt(CONTACT_SOLIMP)
+
+    lines = [
+        '<mujoco model="smdjax_scene">',
+        '  <compiler angle="radian" autolimits="true"/>',
+        f'  <option timestep="{scene.substep_dt:.9g}" gravity="0 0 {-scene.gravity:.9g}" '
+        f'iterations="{options.solver_iterations}" ls_iterations="{options.ls_iterations}" '
+        f'solver="{options.solver.capitalize() if options.solver != "cg" else "CG"}" '
+        f'cone="{options.cone}" integrator="{options.integrator}">',
+        '    <flag eulerdamp="disable"/>',
+        "  </option>",
+        "  <worldbody>",
+        f'    <geom name="ground" type="plane" size="0 0 1" pos="0 0 {scene.ground_height:.9g}" '
+        f'contype="{_WORLD_CONTYPE}" conaffinity="{_WORLD_CONAFF}" friction="{friction}" '
+        f'solref="{_fmt(solref)}" solimp="{solimp}"/>',
+        '    <body name="tool" mocap="true">',
+    ]
+    for i, c in enumerate(np.asarray(scene.rigid.capsules, np.float64).reshape(-1, 7)):
+        lines.append(
+            f'      <geom name="tool_capsule{i}" type="capsule" fromto="{_fmt(c[:6])}" size="{c[6]:.9g}" '
+            f'contype="{_WORLD_CONTYPE}" conaffinity="{_WORLD_CONAFF}" friction="{friction}" '
+            f'solref="{_fmt(solref)}" solimp="{solimp}"/>'
+        )
+    for i, b in enumerate(np.asarray(scene.rigid.boxes, np.float64).reshape(-1, 10)):
+        quat_wxyz = np.array([b[6], b[3], b[4], b[5]])
+        lines.append(
+            f'      <geom name="tool_box{i}" type="box" pos="{_fmt(b[:3])}" quat="{_fmt(quat_wxyz)}" '
+            f'size="{_fmt(b[7:10])}" contype="{_WORLD_CONTYPE}" conaffinity="{_WORLD_CONAFF}" '
+            f'friction="{friction}" solref="{_fmt(solref)}" solimp="{solimp}"/>'
+        )
+    lines.append("    </body>")
+
+    def particle(name, pos, radius, mass, contype, conaff, sref):
+        return [
+            f'    <body name="{name}" pos="{_fmt(pos)}">',
+            f'      <joint name="{name}_x" type="slide" axis="1 0 0"/>',
+            f'      <joint name="{name}_y" type="slide" axis="0 1 0"/>',
+            f'      <joint name="{name}_z" type="slide" axis="0 0 1"/>',
+            f'      <geom type="sphere" size="{radius:.9g}" mass="{mass:.9g}" contype="{contype}" '
+            f'conaffinity="{conaff}" friction="{friction}" solref="{_fmt(sref)}" solimp="{solimp}"/>',
+            f'      <site name="{name}_s"/>',
+            "    </body>",
+        ]
+
+    for i, v in enumerate(verts):
+        lines += particle(
+            f"p{i}", v, cloth.particle_radius, cloth.particle_mass, _CLOTH_CONTYPE, _CLOTH_CONAFF, solref
+        )
+    for i, v in enumerate(loose):
+        lines += particle(
+            f"l{i}", v, scene.loose_radius, scene.loose_mass, _LOOSE_CONTYPE, _LOOSE_CONAFF, loose_solref
+        )
+    lines.append("  </worldbody>")
+
+    pairs, rest, stiffness, damping = cloth_springs(scene)
+    if len(pairs):
+        lines.append("  <tendon>")
+        for (a, b), length, k, c in zip(pairs, rest, stiffness, damping):
+            lines.append(
+                f'    <spatial stiffness="{k:.9g}" damping="{c:.9g}" springlength="{length:.9g}">'
+                f'<site site="p{a}_s"/><site site="p{b}_s"/></spatial>'
+            )
+        lines.append("  </tendon>")
+    lines.append("</mujoco>")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollout
+# ---------------------------------------------------------------------------------------------
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Carry:
+    """What one substep hands the next: generalised positions/velocities and the warm start."""
+
+    qpos: jax.Array  # (nq,) [m] displacement of each particle from its rest position
+    qvel: jax.Array  # (nv,) [m/s]
+    qacc_warmstart: jax.Array  # (nv,) [m/s^2]
+
+
+def _xyzw_to_wxyz(q: jax.Array) -> jax.Array:
+    return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+class MjxRollout:
+    """A compiled, batched, differentiable MJX rollout of one scene (protocol :class:`Rollout`).
+
+    Call: ``rollout(state, rigid_poses (B, F+1, 7), grasp_targets (B, F+1, G, 4))`` returns
+    ``(final_state, particle_trajectory (B, F+1, P, 3) [m])``.
+    """
+
+    def __init__(self, scene: SceneSpec, num_worlds: int, num_frames: int, options: MjxOptions):
+        import mujoco
+        from mujoco import mjx
+
+        from . import mjx_solver
+
+        mjx_solver.check_supported()
+        self.scene = scene
+        self.num_worlds = int(num_worlds)
+        self.num_frames = int(num_frames)
+        self.options = options
+        self.mjcf = build_mjcf(scene, options)
+        self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
+        self.model = mjx.put_model(self.mj_model)
+        self.data0 = mjx.make_data(self.model)
+        self.rest_positions = jnp.asarray(
+            np.concatenate(
+                [
+                    np.asarray(scene.cloth.vertices, np.float64).reshape(-1, 3),
+                    np.asarray(scene.loose_particles, np.float64).reshape(-1, 3),
+                ]
+            ),
+            dtype=self.data0.qpos.dtype,
+        )
+        self.grasp_indices = np.asarray(scene.grasp_indices, np.int64).reshape(-1)
+        num_p = scene.num_particles
+        if np.any((self.grasp_indices < 0) | (self.grasp_indices >= scene.cloth.num_particles)):
+            raise ValueError(f"grasp_indices must index cloth particles in [0, {scene.cloth.num_particles})")
+        self.num_particles = num_p
+        masses = np.concatenate(
+            [
+                np.full(scene.cloth.num_particles, scene.cloth.particle_mass),
+                np.full(num_p - scene.cloth.num_particles, scene.loose_mass),
+            ]
+        )
+        k = scene.grasp_stiffness
+        self._grasp_damping = GRASP_DAMPING_RATIO * 2.0 * np.sqrt(k * masses[self.grasp_indices])
+        self._call = jax.jit(self._batched)
+
+    # -- public ---------------------------------------------------------------------------
+    def initial_state(self) -> SimState:
+        """Scene rest positions, zero velocities, replicated over the ``B`` worlds."""
+        q = jnp.broadcast_to(self.rest_positions, (self.num_worlds,) + self.rest_positions.shape)
+        return SimState(particle_q=q, particle_qd=jnp.zeros_like(q))
+
+    def __call__(
+        self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array
+    ) -> tuple[SimState, jax.Array]:
+        """Run ``num_frames`` frames for every world (shapes in the class docstring)."""
+        b, f, g, p = self.num_worlds, self.num_frames, len(self.grasp_indices), self.num_particles
+        dtype = self.data0.qpos.dtype
+        rigid_poses = jnp.asarray(rigid_poses, dtype)
+        grasp_targets = jnp.asarray(grasp_targets, dtype).reshape(b, f + 1, g, 4)
+        expect = {
+            "state.particle_q": ((b, p, 3), state.particle_q.shape),
+            "state.particle_qd": ((b, p, 3), state.particle_qd.shape),
+            "rigid_poses": ((b, f + 1, 7), rigid_poses.shape),
+        }
+        for name, (want, got) in expect.items():
+            if tuple(want) != tuple(got):
+                raise ValueError(f"MJX rollout: {name} has shape {got}, expected {want}")
+        return self._call(
+            self.model,
+            self.data0,
+            jnp.asarray(state.particle_q, dtype),
+            jnp.asarray(state.particle_qd, dtype),
+            rigid_poses,
+            grasp_targets,
+        )
+
+    # -- internals --------------------------------------------------------------------------
+    def _batched(self, model, data0, q, qd, rigid_poses, grasp_targets):
+        fn = functools.partial(self._world, model, data0)
+        q_final, qd_final, traj = jax.vmap(fn)(q, qd, rigid_poses, grasp_targets)
+        return SimState(particle_q=q_final, particle_qd=qd_final), traj
+
+    def _world(self, model, data0, q, qd, rigid_poses, grasp_targets):
+        """One world: ``q, qd (P, 3)``, ``rigid_poses (F+1, 7)``, ``grasp_targets (F+1, G, 4)``."""
+        from . import mjx_solver
+
+        substeps = self.scene.substeps
+        rest = self.rest_positions
+        grasp_dofs = jnp.asarray(
+            (3 * self.grasp_indices[:, None] + np.arange(3)[None, :]).reshape(-1), jnp.int32
+        )
+        grasp_k = self.scene.grasp_stiffness
+        grasp_c = jnp.asarray(self._grasp_damping, q.dtype)[:, None]
+        grasp_idx = jnp.asarray(self.grasp_indices, jnp.int32)
+
+        def substep(carry: _Carry, inputs):
+            pose, target = inputs  # (7,), (G, 4)
+            x = (carry.qpos.reshape(-1, 3) + rest)[grasp_idx]
+            v = carry.qvel.reshape(-1, 3)[grasp_idx]
+            force = target[:, 3:4] * (grasp_k * (target[:, :3] - x) - grasp_c * v)
+            qfrc = jnp.zeros_like(carry.qvel).at[grasp_dofs].add(force.reshape(-1))
+            d = data0.replace(
+                qpos=carry.qpos,
+                qvel=carry.qvel,
+                qacc_warmstart=carry.qacc_warmstart,
+                mocap_pos=pose[None, :3],
+                mocap_quat=_xyzw_to_wxyz(pose[None, 3:]),
+                qfrc_applied=qfrc,
+            )
+            d = mjx_solver.step(model, d)
+            return _Carry(d.qpos, d.qvel, d.qacc_warmstart), None
+
+        substep = jax.checkpoint(substep)
+        fractions = (jnp.arange(substeps, dtype=q.dtype) + 1.0) / substeps
+
+        def frame(carry: _Carry, inputs):
+            pose_a, pose_b, target_a, target_b = inputs
+            poses = geometry.pose_interpolate(pose_a[None], pose_b[None], fractions)
+            targets = target_a[None] + fractions[:, None, None] * (target_b - target_a)[None]
+            carry, _ = jax.lax.scan(substep, carry, (poses, targets))
+            return carry, carry.qpos.reshape(-1, 3) + rest
+
+        init = _Carry(
+            qpos=(q - rest).reshape(-1),
+            qvel=qd.reshape(-1),
+            qacc_warmstart=jnp.zeros_like(qd.reshape(-1)),
+        )
+        xs = (rigid_poses[:-1], rigid_poses[1:], grasp_targets[:-1], grasp_targets[1:])
+        final, traj = jax.lax.scan(frame, init, xs)
+        traj = jnp.concatenate([q[None], traj], axis=0)
+        return final.qpos.reshape(-1, 3) + rest, final.qvel.reshape(-1, 3), traj
+
+
+def check_trajectory(scene: SceneSpec, particle_trajectory, particle_qd=None) -> None:
+    """Raise :class:`SimulationError` (outside ``jit``) if a rollout blew up.
+
+    ``particle_trajectory (B, F+1, P, 3)`` [m]; ``particle_qd (B, P, 3)`` [m/s] optional.
+    """
+    traj = np.asarray(particle_trajectory)
+    if not np.all(np.isfinite(traj)):
+        raise SimulationError("MJX rollout produced non-finite particle positions")
+    if np.max(np.abs(traj)) > scene.max_extent:
+        raise SimulationError(f"MJX rollout: particles left the scene (|x| > {scene.max_extent} m)")
+    if particle_qd is not None and np.max(np.linalg.norm(np.asarray(particle_qd), axis=-1)) > scene.max_speed:
+        raise SimulationError(f"MJX rollout: particle speed above {scene.max_speed} m/s")
+
+
+@dataclasses.dataclass(frozen=True)
+class MjxBackend:
+    """Factory of :class:`MjxRollout` (registered as ``"mjx"`` in :mod:`smdjax.sim`)."""
+
+    options: MjxOptions = MjxOptions()
+    name: str = "mjx"
+
+    def make_rollout(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> MjxRollout:
+        """Build a rollout for ``num_worlds`` copies of ``scene`` over ``num_frames`` frames."""
+        return MjxRollout(scene, num_worlds, num_frames, self.options)
+
+
+def make_backend(**options) -> MjxBackend:
+    """``get_backend("mjx", **options)``: ``options`` are :class:`MjxOptions` fields."""
+    known = {f.name for f in dataclasses.fields(MjxOptions)}
+    unknown = set(options) - known
+    if unknown:
+        raise ValueError(f"unknown MJX backend options {sorted(unknown)}; known: {sorted(known)}")
+    if "contact_solref" in options and options["contact_solref"] is not None:
+        options["contact_solref"] = tuple(float(v) for v in options["contact_solref"])
+    return MjxBackend(options=MjxOptions(**options))
