@@ -23,10 +23,12 @@ from smdjax.planning import (
     StageResolutionError,
     VLMConfigError,
     VLMPlanner,
+    add_region_anchors,
     annotate,
     build_annotated_keypoints,
     build_prompt,
     deformable_regions_from_particles,
+    keypoint_regions_from_point_regions,
     load_stage_data,
     make_planner,
     parse_plan,
@@ -132,9 +134,21 @@ def test_deformable_regions_from_particles():
     regions = {"opening_top": np.array([12, 11, 99]), "closed_end": np.array([30, 31])}
     assert deformable_regions_from_particles(skeleton, regions) == {"opening_top": (2, 1)}
     positions = np.zeros((40, 3))
-    positions[:, 0] = np.arange(40) * 0.01
-    with_fallback = deformable_regions_from_particles(skeleton, regions, positions)
-    assert with_fallback["closed_end"] == (3,)  # particle 20 is the skeleton point nearest 30, 31
+    positions[:, 0] = np.arange(40) * 0.001  # particle 20 lies 1 cm from particles 30, 31
+    near = deformable_regions_from_particles(skeleton, regions, positions)
+    assert near["closed_end"] == (3,)
+    strict = keypoint_regions_from_point_regions(skeleton, regions, positions, max_fallback_distance_m=0.005)
+    assert "closed_end" not in strict  # too far to stand for the region
+
+
+def test_region_anchors_fill_regions_without_keypoints():
+    skeleton = np.array([0, 1, 2])
+    positions = np.zeros((10, 3))
+    positions[:, 1] = np.arange(10) * 0.1
+    regions = {"collar_right": np.array([7, 8, 9]), "body": np.array([0, 1, 2, 3])}
+    indices, rows = add_region_anchors(skeleton, regions, positions, ["collar_right", "body", "absent"])
+    assert indices.tolist() == [0, 1, 2, 8]  # the collar's centre particle is appended
+    assert rows == {"collar_right": (3,), "body": (0, 1, 2)}
 
 
 # --------------------------------------------------------------------------------------------

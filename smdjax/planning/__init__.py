@@ -43,7 +43,13 @@ from .client import (
     endpoint_configured,
     resolve_vlm_config,
 )
-from .keypoints import AnnotatedKeypoints, build_annotated_keypoints, deformable_regions_from_particles
+from .keypoints import (
+    AnnotatedKeypoints,
+    add_region_anchors,
+    build_annotated_keypoints,
+    deformable_regions_from_particles,
+    keypoint_regions_from_point_regions,
+)
 from .offline import (
     OfflinePlanner,
     StageData,
@@ -142,10 +148,12 @@ __all__ = [
     "VLMPlanner",
     "VLMResponseError",
     "VLMTimeoutError",
+    "add_region_anchors",
     "build_annotated_keypoints",
     "build_prompt",
     "deformable_regions_from_particles",
     "endpoint_configured",
+    "keypoint_regions_from_point_regions",
     "load_stage_data",
     "make_planner",
     "parse_plan",

@@ -9,7 +9,7 @@ keypoints and ``N_d`` annotated deformable keypoints,
 The annotated set is usually a small candidate subset of the structural keypoints K_r, K_d (the
 endpoints of C_sparse plus a few keypoints of the named regions), not all of them: a VLM cannot
 read hundreds of numbered dots. ``rigid_source_indices`` / ``deformable_source_indices`` map each
-annotated keypoint back to its row in the caller's K_r / K_d.
+annotated keypoint back to the caller's arrays (rows of K_r / K_d, or point indices).
 """
 
 from __future__ import annotations
@@ -24,6 +24,9 @@ DEFAULT_GRASP_REGION_SIZE = 3
 """Rigid keypoints nearest the grasp point that form the ``"grasp"`` rigid region."""
 
 GRASP_REGION = "grasp"
+
+DEFAULT_MAX_FALLBACK_DISTANCE_M = 0.02
+"""How far [m] a keypoint may lie from a region that contains no keypoint and still stand for it."""
 
 
 def _ids_tuple(ids) -> tuple[int, ...]:
@@ -42,8 +45,10 @@ class AnnotatedKeypoints:
         keypoints in that region.
       rigid_regions: region name (e.g. ``"grasp"``) -> ordered global ids of rigid keypoints.
       sparse_pairs: ``((rigid_id, deformable_id), ...)`` global ids of C_sparse (computed at run time).
-      rigid_source_indices: ``(N_r,)`` row of each annotated rigid keypoint in the caller's K_r.
-      deformable_source_indices: ``(N_d,)`` row of each annotated deformable keypoint in K_d.
+      rigid_source_indices: ``(N_r,)`` index of each annotated rigid keypoint in the caller's source
+        array (a row of K_r, or a surface point index).
+      deformable_source_indices: ``(N_d,)`` index of each annotated deformable keypoint in the
+        caller's source array (a row of K_d, or a particle index when region anchors were added).
     """
 
     rigid_points: np.ndarray
@@ -139,7 +144,7 @@ class AnnotatedKeypoints:
         raise KeyError(f"keypoint {keypoint_id} is not annotated; {self.describe_ids()}")
 
     def source_index(self, keypoint_id: int) -> int:
-        """Row of the keypoint in the caller's K_r (rigid) or K_d (deformable) arrays."""
+        """Index of the keypoint in the caller's source array (identity when none was given)."""
         kind = self.object_of(keypoint_id)
         if kind is None:
             raise KeyError(f"keypoint {keypoint_id} is not annotated; {self.describe_ids()}")
@@ -159,38 +164,95 @@ class AnnotatedKeypoints:
 # --------------------------------------------------------------------------------------------
 # Builders
 # --------------------------------------------------------------------------------------------
+def keypoint_regions_from_point_regions(
+    keypoint_point_indices: np.ndarray,
+    point_regions: Mapping[str, np.ndarray],
+    point_positions: np.ndarray | None = None,
+    max_fallback_distance_m: float = DEFAULT_MAX_FALLBACK_DISTANCE_M,
+) -> dict[str, tuple[int, ...]]:
+    """Which keypoints lie in each named region of an object's points.
+
+    Works for both objects: cloth particles with skeleton keypoints (``TaskInstance.regions``) and
+    rigid surface points with FPS keypoints (``hanger_regions``, ``book_regions``, ...).
+
+    Args:
+      keypoint_point_indices: ``(N,)`` index of each keypoint among the object's points.
+      point_regions: region name -> point indices (ordered; the order is kept).
+      point_positions: ``(P, 3)`` [m], optional. When a region contains none of the keypoints, it
+        gets the keypoints within ``max_fallback_distance_m`` [m] of its points instead (nearest
+        per region point, in region order). Farther keypoints would change the region's meaning
+        (a shirt's centre line is not its right collar): use :func:`add_region_anchors` then.
+
+    Returns:
+      region name -> LOCAL keypoint rows (``0..N-1``), without repeats, in region order. Regions
+      that stay empty are left out.
+    """
+    keypoint_points = np.asarray(keypoint_point_indices, dtype=np.int64).reshape(-1)
+    row_of_point = {int(p): row for row, p in enumerate(keypoint_points)}
+    regions: dict[str, tuple[int, ...]] = {}
+    for name, members in point_regions.items():
+        members = np.asarray(members, dtype=np.int64).reshape(-1)
+        rows = [row_of_point[int(p)] for p in members if int(p) in row_of_point]
+        if not rows and point_positions is not None and members.size and keypoint_points.size:
+            positions = np.asarray(point_positions, dtype=np.float64)
+            keypoint_xyz = positions[keypoint_points]
+            dist = np.linalg.norm(positions[members][:, None, :] - keypoint_xyz[None, :, :], axis=-1)
+            nearest = np.argmin(dist, axis=1)
+            close = dist[np.arange(members.size), nearest] <= max_fallback_distance_m
+            rows = [int(r) for r in nearest[close]]
+        unique_rows = tuple(dict.fromkeys(rows))
+        if unique_rows:
+            regions[str(name)] = unique_rows
+    return regions
+
+
+def add_region_anchors(
+    keypoint_point_indices: np.ndarray,
+    point_regions: Mapping[str, np.ndarray],
+    point_positions: np.ndarray,
+    region_names: Sequence[str],
+) -> tuple[np.ndarray, dict[str, tuple[int, ...]]]:
+    """Make sure every region in ``region_names`` contains an annotated keypoint.
+
+    A region that holds none of the keypoints (a shirt's collar has no skeleton point) gets one
+    *anchor*: its point nearest the region centroid, appended after the existing keypoints (so
+    rows of C_sparse stay valid).
+
+    Args:
+      keypoint_point_indices: ``(N,)`` point index of each keypoint (e.g. skeleton particle indices).
+      point_regions: region name -> point indices; point_positions: ``(P, 3)`` [m].
+      region_names: the regions the plan needs (``StageData.required_regions[kind]``); names that
+        the object does not have are skipped (resolving the plan reports them).
+
+    Returns:
+      ``(point_indices (N + A,), regions)``: the keypoints followed by ``A`` anchors, and region name
+      -> local rows by membership (:func:`keypoint_regions_from_point_regions`).
+    """
+    indices = [int(i) for i in np.asarray(keypoint_point_indices, dtype=np.int64).reshape(-1)]
+    present = set(indices)
+    positions = np.asarray(point_positions, dtype=np.float64)
+    for name in region_names:
+        members = np.asarray(point_regions.get(name, ()), dtype=np.int64).reshape(-1)
+        if members.size == 0 or present.intersection(members.tolist()):
+            continue
+        member_xyz = positions[members]
+        anchor = int(members[np.argmin(np.linalg.norm(member_xyz - member_xyz.mean(axis=0), axis=-1))])
+        indices.append(anchor)
+        present.add(anchor)
+    point_indices = np.asarray(indices, dtype=np.int64)
+    return point_indices, keypoint_regions_from_point_regions(point_indices, point_regions)
+
+
 def deformable_regions_from_particles(
     skeleton_particle_indices: np.ndarray,
     particle_regions: Mapping[str, np.ndarray],
     particle_positions: np.ndarray | None = None,
 ) -> dict[str, tuple[int, ...]]:
-    """Which skeleton keypoints lie in each named particle region of the cloth.
-
-    Args:
-      skeleton_particle_indices: ``(N_d,)`` particle index of each deformable keypoint (K_d).
-      particle_regions: region name -> particle indices (``TaskInstance.regions``).
-      particle_positions: ``(P, 3)`` [m], optional. When a region contains no skeleton particle,
-        it gets the skeleton keypoints nearest to its particles instead (in region order).
-
-    Returns:
-      region name -> LOCAL deformable indices (rows of K_d), in the order the region lists its
-      particles. Regions that stay empty are left out.
-    """
-    skeleton = np.asarray(skeleton_particle_indices, dtype=np.int64).reshape(-1)
-    row_of_particle = {int(p): row for row, p in enumerate(skeleton)}
-    regions: dict[str, tuple[int, ...]] = {}
-    for name, members in particle_regions.items():
-        members = np.asarray(members, dtype=np.int64).reshape(-1)
-        rows = [row_of_particle[int(p)] for p in members if int(p) in row_of_particle]
-        if not rows and particle_positions is not None and members.size and skeleton.size:
-            positions = np.asarray(particle_positions, dtype=np.float64)
-            skeleton_xyz = positions[skeleton]
-            dist = np.linalg.norm(positions[members][:, None, :] - skeleton_xyz[None, :, :], axis=-1)
-            rows = [int(r) for r in np.argmin(dist, axis=1)]
-        unique_rows = tuple(dict.fromkeys(rows))
-        if unique_rows:
-            regions[str(name)] = unique_rows
-    return regions
+    """:func:`keypoint_regions_from_point_regions` for the cloth: skeleton particle indices
+    ``(N_d,)``, particle regions, particle positions ``(P, 3)`` [m] -> region name -> rows of K_d."""
+    return keypoint_regions_from_point_regions(
+        skeleton_particle_indices, particle_regions, particle_positions
+    )
 
 
 def build_annotated_keypoints(
