@@ -467,6 +467,8 @@ def test_unknown_task_lists_the_known_ones():
 def test_stage_data_from_config_dict(keypoints):
     planner = make_planner({"stage_data": raw_stage_data("book")}, environ=NO_NETWORK_ENV)
     assert planner.plan("", keypoints).stages[-1].name == "insert_book"
+    from_list = make_planner({"stage_data": raw_stage_data("book")["stages"]}, environ=NO_NETWORK_ENV)
+    assert from_list.plan("", keypoints).stages == planner.plan("", keypoints).stages
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ import pytest
 
 from smdjax.planning import (
     ChatClient,
+    PlanningError,
     PlanParseError,
     VLMConfigError,
     VLMConnectionError,
@@ -321,6 +322,12 @@ def test_planner_gives_up_after_the_single_retry(server):
     message = str(info.value)
     assert "not JSON" in message and "both keypoints lie on the rigid object" in message
     assert len(server.requests) == 2
+
+
+def test_planner_needs_the_annotated_image(server):
+    with pytest.raises(PlanningError, match="needs images"):
+        VLMPlanner(client_for(server)).plan("insert it", keypoints(), images=[])
+    assert not server.requests
 
 
 def test_make_planner_talks_to_the_configured_endpoint(server):

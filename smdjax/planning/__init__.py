@@ -14,7 +14,8 @@ Config (a mapping, e.g. the ``planner`` node of the run config)::
 
     planner: auto            # "auto" (VLM if an endpoint is configured, else offline) | "offline" | "vlm"
     task: racket             # which stage data the offline planner reads
-    stage_data: {...}        # or the stage data itself (a dict in the scenes/stages schema)
+    stage_data: {...}        # or the stage data itself (a dict in the scenes/stages schema, or its
+                             # "stages" list alone, e.g. TaskInstance.stages)
     vlm: {base_url: ..., model: ..., api_key: ..., timeout_s: 60, max_retries: 2}
 
 The ``vlm`` entries fall back to ``SMDJAX_VLM_BASE_URL``, ``SMDJAX_VLM_MODEL``,
@@ -51,6 +52,7 @@ from .keypoints import (
     keypoint_regions_from_point_regions,
 )
 from .offline import (
+    STAGE_DATA_SCHEMA,
     OfflinePlanner,
     StageData,
     StageDataError,
@@ -85,6 +87,14 @@ def _offline_planner(config: Mapping) -> OfflinePlanner:
     stage_data = config.get("stage_data")
     if isinstance(stage_data, StageData):
         return OfflinePlanner(stage_data)
+    if isinstance(stage_data, (list, tuple)):  # a bare stage list, e.g. TaskInstance.stages
+        task = str(config.get("task") or "config")
+        stage_data = {
+            "schema": STAGE_DATA_SCHEMA,
+            "task": task,
+            "description": task,
+            "stages": list(stage_data),
+        }
     if stage_data is not None:
         return OfflinePlanner(parse_stage_data(dict(stage_data), source="config stage_data"))
     task = config.get("task")

@@ -337,7 +337,13 @@ class VLMPlanner:
         Raises:
           PlanParseError: both replies were rejected (the message holds both rejections).
           VLMError: the endpoint failed.
+          PlanningError: no image was given.
         """
+        if not images:
+            raise PlanningError(
+                "the VLM planner needs images: the annotated keypoint image first, then demonstration "
+                "frames (see smdjax.planning.annotate.planner_images)"
+            )
         prompt_text = build_prompt(
             task_description, keypoints, num_demonstration_images=max(len(images) - 1, 0)
         )
