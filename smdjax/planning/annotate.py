@@ -110,6 +110,34 @@ def _draw_cloud(axes, points: np.ndarray, color: str, size: float, alpha: float)
     axes.scatter(uv[order, 0], uv[order, 1], s=size, c=color, alpha=alpha, linewidths=0, zorder=1)
 
 
+LABEL_CHAR_WIDTH_PX = 7.0
+LABEL_HEIGHT_PX = 12.0
+# Where a label may sit relative to its dot [px] (x right, y up), in order of preference.
+LABEL_OFFSETS_PX = ((5.0, 5.0), (5.0, -16.0), (-5.0, 5.0), (-5.0, -16.0), (12.0, -5.0), (-12.0, -5.0))
+
+
+def _label_offsets_px(anchors_px: np.ndarray, label_lengths: Sequence[int]) -> list[tuple[float, float]]:
+    """Greedy label placement: for each dot (in priority order) the first offset whose label box
+    does not overlap an already placed one (the first offset if none is free)."""
+    placed: list[tuple[float, float, float, float]] = []
+    chosen = []
+    for (x, y), length in zip(anchors_px, label_lengths):
+        width = LABEL_CHAR_WIDTH_PX * length
+        best = None
+        for dx, dy in LABEL_OFFSETS_PX:
+            left = x + dx if dx >= 0 else x + dx - width
+            box = (left, y + dy, left + width, y + dy + LABEL_HEIGHT_PX)
+            if not any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3] for b in placed):
+                best = ((dx, dy) if dx >= 0 else (dx - width, dy), box)
+                break
+        if best is None:
+            dx, dy = LABEL_OFFSETS_PX[0]
+            best = ((dx, dy), (x + dx, y + dy, x + dx + width, y + dy + LABEL_HEIGHT_PX))
+        chosen.append(best[0])
+        placed.append(best[1])
+    return chosen
+
+
 def render_keypoint_image(
     rigid_points: np.ndarray,
     deformable_points: np.ndarray,
@@ -148,21 +176,33 @@ def render_keypoint_image(
     keypoints += [(num_rigid + j, p, DEFORMABLE_COLOR) for j, p in enumerate(deformable)]
     if keypoints:
         uv, depth = project_points(np.stack([p for _, p, _ in keypoints]))
-        for rank, k in enumerate(np.argsort(depth, kind="stable")):
-            keypoint_id, _, color = keypoints[k]
+        order = np.argsort(depth, kind="stable")  # far to near: nearer dots are drawn on top
+        for rank, k in enumerate(order):
             axes.scatter(
-                [uv[k, 0]], [uv[k, 1]], s=46, c=color, edgecolors="white", linewidths=0.8, zorder=3 + rank
+                [uv[k, 0]],
+                [uv[k, 1]],
+                s=46,
+                c=keypoints[k][2],
+                edgecolors="white",
+                linewidths=0.8,
+                zorder=3 + rank,
             )
+        anchors_px = axes.transData.transform(uv)
+        offsets_px = _label_offsets_px(
+            anchors_px[order[::-1]], [len(str(keypoints[k][0])) for k in order[::-1]]
+        )
+        for k, offset in zip(order[::-1], offsets_px):  # near to far: nearer labels get the best place
+            keypoint_id, _, color = keypoints[k]
             axes.annotate(
                 str(keypoint_id),
                 (uv[k, 0], uv[k, 1]),
-                xytext=(4, 4),
+                xytext=(offset[0] * 72.0 / DPI, offset[1] * 72.0 / DPI),
                 textcoords="offset points",
                 fontsize=8,
                 fontweight="bold",
                 color=color,
-                zorder=3 + rank,
-                bbox={"boxstyle": "round,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.7},
+                zorder=3 + len(keypoints),
+                bbox={"boxstyle": "round,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.8},
             )
     legend = f"blue: rigid ids 0-{num_rigid - 1}" if num_rigid else "no rigid keypoints"
     legend += (
