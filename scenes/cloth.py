@@ -28,6 +28,8 @@ class ClothMesh:
       skeleton: ``(S,)`` int32 vertex indices, in a fixed family-wide order (the N_d skeleton points).
       regions: named vertex index sets (for instance ``"opening_top"``) used by plans and grasps.
       family: family name (``"bag"``, ``"shirt"``, ``"backpack"``).
+      springs: ``(S, 2)`` int32 vertex pairs joined by springs at their rest distance (padding
+        between layers, stitches); the simulator adds them to the cloth.
     """
 
     vertices: np.ndarray
@@ -36,6 +38,7 @@ class ClothMesh:
     skeleton: np.ndarray
     regions: dict
     family: str
+    springs: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int32))
 
     @property
     def num_vertices(self) -> int:
@@ -64,6 +67,7 @@ def make_pocket(
     layer_gap: float = 0.004,
     family: str = "bag",
     skeleton_shape: tuple[int, int] = (8, 5),
+    padded: bool = False,
 ) -> ClothMesh:
     """Two cloth layers stitched on three sides: closed at x = 0 and at y = +-width/2, open at x = length.
 
@@ -71,6 +75,9 @@ def make_pocket(
     vertices are shared by both layers (a pocket). Template coordinates are
     ``(x / length, y / width + 1/2, layer)``. The skeleton is a ``skeleton_shape`` grid on each
     layer (bottom first), ``2 * prod(skeleton_shape)`` points ordered by (layer, u, v).
+
+    With ``padded=True`` each interior top vertex is joined to the bottom vertex below it by a
+    spring (``springs``), a model of a padded bag whose top layer keeps its height.
 
     Regions: ``opening_top`` / ``opening_bottom`` (vertices of each layer on the open edge, from
     -y to +y), ``closed_end`` (stitched edge at x = 0), ``bottom`` / ``top`` (all vertices of each layer).
@@ -112,7 +119,12 @@ def make_pocket(
         "bottom": np.unique(bottom),
         "top": np.unique(top[1:, 1 : ny - 1]),
     }
+    springs = np.zeros((0, 2), np.int32)
+    if padded:
+        inner = [(bottom[i, j], top[i, j]) for i in range(1, nx) for j in range(1, ny - 1)]
+        springs = np.asarray(inner, np.int32)
     return ClothMesh(
+        springs=springs,
         vertices=np.asarray(verts, np.float64),
         faces=faces,
         template=np.asarray(tmpl, np.float64),

@@ -57,7 +57,8 @@ class ClothSpec:
       stretch_damping: FEM triangle damping ``tri_kd`` [N s/m].
       bend_stiffness: bending edge stiffness ``edge_ke`` [N m/rad].
       bend_damping: bending damping ``edge_kd``.
-      seams: ``(S, 2)`` int pairs of particles joined by stiff springs (stitched layers).
+      seams: ``(S, 2)`` int pairs of particles joined by stiff springs at their rest distance
+        (stitches between layers, padding).
     """
 
     vertices: np.ndarray

@@ -1,0 +1,85 @@
+"""Keypoint constraint costs of the paper (section 4.C), as jit-compiled JAX functions.
+
+* Positional: ``c_pos = 1/N_s sum_i |k_r^i - k_d^i|`` [m].
+* Directional: ``c_ori = arccos(n_r . n_d)`` [rad], with ``n = (k2 - k1) x (k3 - k1) / |...|`` on each
+  object for the three plane keypoints.
+
+Numerics (both values equal the paper's equations up to O(eps)):
+
+* distances use ``safe_norm`` so the gradient is finite (zero) at zero distance;
+* the angle is evaluated as ``atan2(|c_r x c_d|, c_r . c_d)`` of the unnormalised plane vectors,
+  which equals ``arccos(n_r . n_d)`` but has finite gradients at parallel and anti-parallel
+  normals, where ``arccos`` has an infinite derivative.
+
+Near-collinear policy: a triple is chosen at construction time so both triangles have quality
+>= ``smdjax.sparse.MIN_PLANE_QUALITY`` (else an error). At run time a triangle can still collapse
+(the cloth folds): then its normal is meaningless, so ``orientation_cost`` is multiplied by a
+confidence ``g = smoothstep(quality / COLLINEAR_QUALITY)`` of the worse triangle, which fades the
+directional term out (to zero at collinear points) instead of feeding noise to the optimiser.
+``orientation_confidence`` returns that factor so callers can report it.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import geometry
+
+# Safe-norm epsilon for distances [m] and for plane vectors [m^2].
+DISTANCE_EPS = 1e-9
+PLANE_EPS = 1e-12
+# Triangle quality below which the directional cost fades out (see module docstring).
+COLLINEAR_QUALITY = 0.05
+
+
+@jax.jit
+def position_cost(rigid_keypoints: jax.Array, deformable_keypoints: jax.Array) -> jax.Array:
+    """c_pos [m]: mean distance of ``(N_s, 3)`` rigid and deformable keypoint pairs [m]."""
+    return jnp.mean(geometry.safe_norm(rigid_keypoints - deformable_keypoints, eps=DISTANCE_EPS))
+
+
+def _angle_between(a: jax.Array, b: jax.Array) -> jax.Array:
+    cross = geometry.safe_norm(jnp.cross(a, b), eps=PLANE_EPS)
+    return jnp.arctan2(cross, jnp.dot(a, b))
+
+
+def orientation_confidence(rigid_plane: jax.Array, deformable_plane: jax.Array) -> jax.Array:
+    """Weight in [0, 1] of the directional cost from the worse of the two ``(3, 3)`` triangles."""
+    q = jnp.minimum(geometry.triangle_quality(*rigid_plane), geometry.triangle_quality(*deformable_plane))
+    x = jnp.clip(q / COLLINEAR_QUALITY, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+@jax.jit
+def orientation_angle(rigid_plane: jax.Array, deformable_plane: jax.Array) -> jax.Array:
+    """Raw ``arccos(n_r . n_d)`` [rad] for ``(3, 3)`` plane keypoints (rows k1, k2, k3)."""
+    return _angle_between(geometry.plane_cross(*rigid_plane), geometry.plane_cross(*deformable_plane))
+
+
+@jax.jit
+def orientation_cost(rigid_plane: jax.Array, deformable_plane: jax.Array) -> jax.Array:
+    """c_ori [rad] with the near-collinear fade-out (module docstring)."""
+    return orientation_angle(rigid_plane, deformable_plane) * orientation_confidence(rigid_plane, deformable_plane)
+
+
+@jax.jit
+def keypoint_cost(
+    rigid_keypoints: jax.Array,
+    deformable_keypoints: jax.Array,
+    plane_order: jax.Array,
+    w_pos: float | jax.Array = 1.0,
+    w_ori: float | jax.Array = 0.1,
+) -> tuple[jax.Array, dict]:
+    """``w_pos c_pos + w_ori c_ori`` for ``(N_s, 3)`` keypoint pairs; ``plane_order (3,)`` picks the plane triple.
+
+    Returns ``(cost, {"c_pos": [m], "c_ori": [rad], "ori_confidence": []})``.
+    """
+    c_pos = position_cost(rigid_keypoints, deformable_keypoints)
+    rp, dp = rigid_keypoints[plane_order], deformable_keypoints[plane_order]
+    c_ori = orientation_cost(rp, dp)
+    return w_pos * c_pos + w_ori * c_ori, {
+        "c_pos": c_pos,
+        "c_ori": c_ori,
+        "ori_confidence": orientation_confidence(rp, dp),
+    }

@@ -1,0 +1,315 @@
+"""Put racket into bag (paper task 2).
+
+A racket bag (two cloth layers stitched on three sides, open at one end) lies flat on the table
+with its closed end at the bag frame's origin and its opening towards +x. Robot A grasps the top
+layer at the middle of the opening and lifts it (auxiliary stage); robot B holds the racket and
+inserts it head first (interaction stage). Success (paper appendix): the racket is fully inside the
+bag and geometrically aligned with it; thresholds are in the task config (``success``) and in
+``docs/tasks.md``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import geometry
+from ..scenes import data_path
+from ..scenes.cloth import make_pocket
+from ..scenes.racket import make_racket, racket_axis_points, sample_racket
+from ..sim.base import ClothSpec, SceneSpec
+from . import register
+from .base import Demonstration, SuccessReport, TaskInstance
+
+DEFAULT_CONFIG = {
+    "seed": 0,
+    "subtype": "tennis",  # tennis | badminton | table_tennis
+    "scale_range": [0.95, 1.05],
+    "bag_margin_length": 0.12,  # bag length = racket length + margin [m]
+    "bag_margin_width": 0.10,  # bag width = head width + margin [m]
+    "cell_size": 0.05,  # cloth resolution [m]
+    "bag_puff": 0.05,  # rest height of the top layer above the bottom one (a padded bag) [m]
+    "bag_yaw_range_deg": [-8.0, 8.0],
+    "bag_offset_range": 0.03,  # [m], uniform in x and y
+    "racket_offset_range": 0.03,  # lateral offset of the racket's start [m]
+    "racket_yaw_range_deg": [-8.0, 8.0],
+    "racket_start_gap": 0.06,  # head tip distance in front of the opening at start [m]
+    "insert_height": 0.032,  # racket centre height while inserting [m]
+    "start_height": 0.06,  # racket centre height at start [m]
+    "tip_clearance": 0.05,  # head tip distance from the closed end at the end of the demo [m]
+    "lift_height": 0.12,  # robot A's lift of the opening [m]
+    "grasp_count": 3,  # particles robot A holds at the middle of the opening
+    "lift_frames": 10,
+    "insert_frames": 30,
+    "rigid_mesh": None,  # optional user mesh paths (see smdjax.meshes)
+    "deformable_mesh": None,
+    "physics": {
+        "substeps": 16,
+        "frame_dt": 1.0 / 30.0,
+        "particle_mass": 0.002,
+        "particle_radius": 0.006,
+        "stretch_stiffness": 60.0,
+        "bend_stiffness": 0.01,
+        "contact_stiffness": 200.0,
+        "contact_damping": 1.0,
+        "friction": 0.2,
+    },
+    "success": {
+        "inside_fraction": 0.95,  # share of racket surface samples inside the bag
+        "max_axis_angle_deg": 20.0,  # racket long axis vs bag axis
+        "max_face_angle_deg": 35.0,  # racket face normal vs bag normal
+        "tolerance": 0.02,  # slack for 'inside' tests [m]
+    },
+}
+
+
+def _merge(base: dict, override: dict | None) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in (override or {}).items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([0.0, 0.0, np.sin(0.5 * yaw), np.cos(0.5 * yaw)])
+
+
+def load_stages(task: str) -> list:
+    """The task's stage list from ``scenes/stages/<task>.json`` (empty if not written yet)."""
+    path = data_path("stages", f"{task}.json")
+    if not path.is_file():
+        return []
+    data = json.loads(path.read_text())
+    return list(data.get("stages", []))
+
+
+@register("racket")
+class RacketTask:
+    name = "racket"
+
+    def default_config(self) -> dict:
+        return copy.deepcopy(DEFAULT_CONFIG)
+
+    # ------------------------------------------------------------------ scene
+    def build(self, config: dict | None, seed: int | None = None) -> TaskInstance:
+        cfg = _merge(DEFAULT_CONFIG, config)
+        seed = int(cfg["seed"] if seed is None else seed)
+        rng = np.random.default_rng(seed)
+        phys = cfg["physics"]
+        params = sample_racket(cfg["subtype"], rng, tuple(cfg["scale_range"]))
+        rigid = make_racket(params, seed=seed)
+        length = params.total_length + cfg["bag_margin_length"]
+        width = params.head_width + cfg["bag_margin_width"]
+        cells_x = max(4, int(round(length / cfg["cell_size"])))
+        cells_y = max(4, int(round(width / cfg["cell_size"])))
+        mesh = make_pocket(length, width, cells_x, cells_y, layer_gap=cfg["bag_puff"], skeleton_shape=(5, 4), padded=True
+        )
+
+        yaw = np.deg2rad(rng.uniform(*cfg["bag_yaw_range_deg"]))
+        offset = rng.uniform(-1, 1, 2) * cfg["bag_offset_range"]
+        bag_pose = np.concatenate([[offset[0], offset[1], 0.0], _yaw_quat(yaw)])
+        rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
+        vertices = np.asarray(geometry.transform_points(jnp.asarray(bag_pose), jnp.asarray(rest)))
+
+        # racket starts in front of the opening, head towards the bag (racket +x = bag -x)
+        tip = racket_axis_points(params)[1][0]
+        r_yaw = np.deg2rad(rng.uniform(*cfg["racket_yaw_range_deg"]))
+        lateral = rng.uniform(-1, 1) * cfg["racket_offset_range"]
+        start_local = np.array([length + cfg["racket_start_gap"] + tip, lateral, cfg["start_height"]])
+        start_world = np.asarray(geometry.transform_points(jnp.asarray(bag_pose), jnp.asarray(start_local[None])))[0]
+        racket_pose = np.concatenate([start_world, _yaw_quat(yaw + np.pi + r_yaw)])
+
+        opening = mesh.regions["opening_top"]
+        mid = len(opening) // 2
+        k = int(cfg["grasp_count"])
+        grasp = opening[max(0, mid - k // 2) : max(0, mid - k // 2) + k]
+        cloth = ClothSpec(
+            vertices=vertices,
+            faces=mesh.faces,
+            particle_mass=phys["particle_mass"],
+            particle_radius=phys["particle_radius"],
+            stretch_stiffness=phys["stretch_stiffness"],
+            bend_stiffness=phys["bend_stiffness"],
+            seams=mesh.springs,
+        )
+        scene = SceneSpec(
+            cloth=cloth,
+            rigid=rigid,
+            grasp_indices=np.asarray(grasp, np.int32),
+            frame_dt=phys["frame_dt"],
+            substeps=int(phys["substeps"]),
+            contact_stiffness=phys["contact_stiffness"],
+            contact_damping=phys["contact_damping"],
+            friction=phys["friction"],
+        )
+        return TaskInstance(
+            name=self.name,
+            seed=seed,
+            params={"racket": params.__dict__, "bag_length": length, "bag_width": width, "bag_pose": bag_pose.tolist()},
+            scene=scene,
+            deformable_skeleton=mesh.skeleton,
+            deformable_template=mesh.template,
+            regions=mesh.regions,
+            rigid_initial_pose=racket_pose.astype(np.float32),
+            stages=load_stages(self.name),
+            extras={"config": cfg, "racket_params": params, "bag_pose": bag_pose, "tip": tip},
+        )
+
+    # ------------------------------------------------------------ trajectories
+    def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
+        """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift the opening straight up."""
+        cfg = instance.extras["config"]
+        height = cfg["lift_height"] if height is None else height
+        start = instance.scene.cloth.vertices[instance.scene.grasp_indices]
+        s = np.linspace(0.0, 1.0, num_frames + 1)
+        s = 0.5 - 0.5 * np.cos(np.pi * s)  # smooth start and stop
+        xyz = start[None] + s[:, None, None] * np.array([0.0, 0.0, height])
+        return np.concatenate([xyz, np.ones(xyz.shape[:2] + (1,))], axis=-1).astype(np.float32)
+
+    def hold_targets(self, final_lift: np.ndarray, num_frames: int) -> np.ndarray:
+        """Keep robot A's grasp targets ``(G, 4)`` fixed for ``num_frames`` frames."""
+        return np.broadcast_to(final_lift, (num_frames + 1,) + final_lift.shape).astype(np.float32).copy()
+
+    def demo_final_pose(self, instance: TaskInstance) -> np.ndarray:
+        """Racket pose at the end of the scripted insertion (aligned with the bag axis)."""
+        cfg = instance.extras["config"]
+        bag_pose = instance.extras["bag_pose"]
+        tip = instance.extras["tip"]
+        local = np.array([cfg["tip_clearance"] + tip, 0.0, cfg["insert_height"]])
+        world = np.asarray(geometry.transform_points(jnp.asarray(bag_pose), jnp.asarray(local[None])))[0]
+        yaw = 2.0 * np.arctan2(bag_pose[5], bag_pose[6])
+        return np.concatenate([world, _yaw_quat(yaw + np.pi)]).astype(np.float32)
+
+    def insertion_poses(self, instance: TaskInstance, start_pose: np.ndarray, num_frames: int) -> np.ndarray:
+        """Scripted path ``(num_frames + 1, 7)``: align in front of the opening, then slide in."""
+        cfg = instance.extras["config"]
+        bag_pose = jnp.asarray(instance.extras["bag_pose"])
+        end = jnp.asarray(self.demo_final_pose(instance))
+        entry_local = jnp.array([instance.params["bag_length"] + 0.02 + instance.extras["tip"], 0.0, cfg["insert_height"]])
+        entry = jnp.concatenate([geometry.transform_points(bag_pose, entry_local[None])[0], end[3:]])
+        n_align = max(1, num_frames // 4)
+        s1 = jnp.linspace(0.0, 1.0, n_align + 1)[1:]
+        s2 = jnp.linspace(0.0, 1.0, num_frames - n_align + 1)[1:]
+        start = jnp.asarray(start_pose)
+        first = geometry.pose_interpolate(start[None], entry[None], s1)
+        second = geometry.pose_interpolate(entry[None], end[None], s2)
+        return np.asarray(jnp.concatenate([start[None], first, second]), np.float32)
+
+    def demonstrate(self, instance: TaskInstance, backend) -> Demonstration:
+        """Scripted expert: lift the opening, then insert the racket; returns the final relative pose."""
+        cfg = instance.extras["config"]
+        lift_f, insert_f = int(cfg["lift_frames"]), int(cfg["insert_frames"])
+        total = lift_f + insert_f
+        lift = self.lift_targets(instance, lift_f)
+        targets = np.concatenate([lift, self.hold_targets(lift[-1], insert_f)[1:]])
+        poses = np.concatenate(
+            [
+                np.broadcast_to(instance.rigid_initial_pose, (lift_f + 1, 7)),
+                self.insertion_poses(instance, instance.rigid_initial_pose, insert_f)[1:],
+            ]
+        )
+        rollout = backend.make_rollout(instance.scene, 1, total)
+        _, trajectory = rollout(rollout.initial_state(), jnp.asarray(poses[None]), jnp.asarray(targets[None]))
+        trajectory = np.asarray(trajectory[0])
+        from ..sim.newton import check_health
+
+        check_health(trajectory[None], instance.scene)
+        final_q = trajectory[-1]
+        bag_frame = self.deformable_frame(final_q, instance)
+        relative = np.asarray(geometry.pose_relative(jnp.asarray(bag_frame), jnp.asarray(poses[-1])))
+        return Demonstration(
+            rigid_poses=poses,
+            grasp_targets=targets,
+            particle_trajectory=trajectory,
+            final_relative_pose=relative,
+            success=self.success(instance, final_q, poses[-1]),
+        )
+
+    # ---------------------------------------------------------------- checks
+    def deformable_frame(self, particle_q: np.ndarray, instance: TaskInstance) -> np.ndarray:
+        """Bag frame ``(7,)`` from particles: origin at the closed end's centre (bottom layer), +x to the
+        opening, +z the bottom layer's upward normal."""
+        q = np.asarray(particle_q)
+        closed = q[instance.regions["closed_end"]].mean(axis=0)
+        opening = q[instance.regions["opening_bottom"]].mean(axis=0)
+        bottom = q[instance.regions["bottom"]]
+        centered = bottom - bottom.mean(axis=0)
+        normal = np.linalg.svd(centered, full_matrices=False)[2][-1]
+        normal = normal if normal[2] > 0 else -normal
+        x = opening - closed
+        x = x - normal * np.dot(x, normal)
+        x /= max(np.linalg.norm(x), 1e-9)
+        y = np.cross(normal, x)
+        rot = np.stack([x, y, normal], axis=1)
+        return np.concatenate([closed, _matrix_to_quat(rot)]).astype(np.float32)
+
+    def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
+        """Racket fully inside (surface samples between the layers, within the bag's outline) and aligned."""
+        cfg = instance.extras["config"]["success"]
+        tol = cfg["tolerance"]
+        q = np.asarray(particle_q)
+        frame = jnp.asarray(self.deformable_frame(q, instance))
+        inv = geometry.pose_inverse(frame)
+        pts_world = geometry.transform_points(jnp.asarray(rigid_pose), jnp.asarray(instance.scene.rigid.surface_points))
+        pts = np.asarray(geometry.transform_points(inv, pts_world))
+        local_q = np.asarray(geometry.transform_points(inv, jnp.asarray(q)))
+        open_x = local_q[instance.regions["opening_bottom"], 0].mean()
+        half_w = 0.5 * instance.params["bag_width"]
+        in_outline = (pts[:, 0] >= -tol) & (pts[:, 0] <= open_x + tol) & (np.abs(pts[:, 1]) <= half_w + tol)
+        top = local_q[instance.regions["top"]]
+        d2 = ((pts[:, None, :2] - top[None, :, :2]) ** 2).sum(-1)
+        covered = top[np.argmin(d2, axis=1), 2] >= pts[:, 2] - tol
+        bottom = local_q[instance.regions["bottom"]]
+        d2b = ((pts[:, None, :2] - bottom[None, :, :2]) ** 2).sum(-1)
+        above_floor = bottom[np.argmin(d2b, axis=1), 2] <= pts[:, 2] + tol
+        inside = in_outline & covered & above_floor
+        fraction = float(inside.mean())
+
+        rot = np.asarray(geometry.quat_to_matrix(jnp.asarray(rigid_pose[3:])))
+        frame_rot = np.asarray(geometry.quat_to_matrix(frame[3:]))
+        axis_angle = np.degrees(np.arccos(np.clip(-rot[:, 0] @ frame_rot[:, 0], -1, 1)))
+        face_angle = np.degrees(np.arccos(np.clip(abs(rot[:, 2] @ frame_rot[:, 2]), -1, 1)))
+        ok_inside = fraction >= cfg["inside_fraction"]
+        ok_axis = axis_angle <= cfg["max_axis_angle_deg"]
+        ok_face = face_angle <= cfg["max_face_angle_deg"]
+        reasons = []
+        if not ok_inside:
+            reasons.append(f"only {fraction:.0%} of the racket is inside the bag (need {cfg['inside_fraction']:.0%})")
+        if not ok_axis:
+            reasons.append(f"racket axis {axis_angle:.1f} deg off the bag axis (max {cfg['max_axis_angle_deg']})")
+        if not ok_face:
+            reasons.append(f"racket face {face_angle:.1f} deg off the bag plane (max {cfg['max_face_angle_deg']})")
+        return SuccessReport(
+            success=bool(ok_inside and ok_axis and ok_face),
+            reason="; ".join(reasons) or "racket fully inside and aligned",
+            metrics={
+                "inside_fraction": fraction,
+                "axis_angle_deg": float(axis_angle),
+                "face_angle_deg": float(face_angle),
+            },
+        )
+
+
+def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """xyzw quaternion of a rotation matrix (numerically robust branch selection)."""
+    t = np.trace(m)
+    if t > 0:
+        s = 0.5 / np.sqrt(t + 1.0)
+        q = [(m[2, 1] - m[1, 2]) * s, (m[0, 2] - m[2, 0]) * s, (m[1, 0] - m[0, 1]) * s, 0.25 / s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, 0.0]
+        q[i] = 0.25 * s
+        q[j] = (m[j, i] + m[i, j]) / s
+        q[k] = (m[k, i] + m[i, k]) / s
+        q[3] = (m[k, j] - m[j, k]) / s
+    q = np.asarray(q)
+    return q / np.linalg.norm(q)
