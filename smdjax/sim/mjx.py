@@ -84,6 +84,7 @@ class MjxOptions:
       cone: ``"pyramidal"`` or ``"elliptic"`` friction cone.
       integrator: ``"Euler"`` or ``"implicitfast"`` (MJCF spelling).
       max_particles, max_contact_pairs: the size limits (see module docstring).
+      checkpoint: wrap each substep in ``jax.checkpoint`` (reverse-mode memory O(F * substeps)).
     """
 
     solver: str = "newton"
@@ -94,6 +95,7 @@ class MjxOptions:
     integrator: str = "Euler"
     max_particles: int = MAX_PARTICLES
     max_contact_pairs: int = MAX_CONTACT_PAIRS
+    checkpoint: bool = True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -146,8 +148,10 @@ def contact_pair_count(scene: SceneSpec) -> int:
     """Candidate contact pairs MJX evaluates each substep (ground and rigid geoms included)."""
     n_cloth = scene.cloth.num_particles
     n_loose = int(np.asarray(scene.loose_particles).reshape(-1, 3).shape[0])
-    n_world = 1 + len(np.asarray(scene.rigid.capsules).reshape(-1, 7)) + len(
-        np.asarray(scene.rigid.boxes).reshape(-1, 10)
+    n_world = (
+        1
+        + len(np.asarray(scene.rigid.capsules).reshape(-1, 7))
+        + len(np.asarray(scene.rigid.boxes).reshape(-1, 10))
     )
     return n_cloth * n_world + n_loose * (n_world + n_cloth) + n_loose * (n_loose - 1) // 2
 
@@ -176,8 +180,14 @@ def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
     verts = np.asarray(cloth.vertices, np.float64).reshape(-1, 3)
     loose = np.asarray(scene.loose_particles, np.float64).reshape(-1, 3)
     if options.contact_solref is None:
-        solref = (-scene.contact_stiffness / cloth.particle_mass, -scene.contact_damping / cloth.particle_mass)
-        loose_solref = (-scene.contact_stiffness / scene.loose_mass, -scene.contact_damping / scene.loose_mass)
+        solref = (
+            -scene.contact_stiffness / cloth.particle_mass,
+            -scene.contact_damping / cloth.particle_mass,
+        )
+        loose_solref = (
+            -scene.contact_stiffness / scene.loose_mass,
+            -scene.contact_damping / scene.loose_mass,
+        )
     else:
         solref = loose_solref = tuple(options.contact_solref)
     friction = f"{scene.friction:.6g} 0.005 0.0001"
@@ -265,11 +275,87 @@ def _xyzw_to_wxyz(q: jax.Array) -> jax.Array:
     return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Statics:
+    """Hashable, shape-defining rollout settings (the jit's static argument)."""
+
+    substeps: int
+    grasp_indices: tuple[int, ...]
+    grasp_stiffness: float
+    grasp_damping: tuple[float, ...]
+    checkpoint: bool
+
+
+def _world_rollout(statics: _Statics, model, data0, rest, q, qd, rigid_poses, grasp_targets):
+    """One world: ``rest, q, qd (P, 3)``, ``rigid_poses (F+1, 7)``, ``grasp_targets (F+1, G, 4)``.
+
+    Returns ``(q_final (P, 3), qd_final (P, 3), trajectory (F+1, P, 3))``.
+    """
+    from . import mjx_solver
+
+    grasp = np.asarray(statics.grasp_indices, np.int64)
+    grasp_dofs = jnp.asarray((3 * grasp[:, None] + np.arange(3)[None, :]).reshape(-1), jnp.int32)
+    grasp_idx = jnp.asarray(grasp, jnp.int32)
+    grasp_c = jnp.asarray(statics.grasp_damping, q.dtype)[:, None]
+    grasp_k = statics.grasp_stiffness
+
+    def substep(carry: _Carry, inputs):
+        pose, target = inputs  # (7,), (G, 4)
+        x = (carry.qpos.reshape(-1, 3) + rest)[grasp_idx]
+        v = carry.qvel.reshape(-1, 3)[grasp_idx]
+        force = target[:, 3:4] * (grasp_k * (target[:, :3] - x) - grasp_c * v)
+        qfrc = jnp.zeros_like(carry.qvel).at[grasp_dofs].add(force.reshape(-1))
+        d = data0.replace(
+            qpos=carry.qpos,
+            qvel=carry.qvel,
+            qacc_warmstart=carry.qacc_warmstart,
+            mocap_pos=pose[None, :3],
+            mocap_quat=_xyzw_to_wxyz(pose[None, 3:]),
+            qfrc_applied=qfrc,
+        )
+        d = mjx_solver.step(model, d)
+        return _Carry(d.qpos, d.qvel, d.qacc_warmstart), None
+
+    if statics.checkpoint:
+        substep = jax.checkpoint(substep)
+    fractions = (jnp.arange(statics.substeps, dtype=q.dtype) + 1.0) / statics.substeps
+
+    def frame(carry: _Carry, inputs):
+        pose_a, pose_b, target_a, target_b = inputs
+        poses = geometry.pose_interpolate(pose_a[None], pose_b[None], fractions)
+        targets = target_a[None] + fractions[:, None, None] * (target_b - target_a)[None]
+        carry, _ = jax.lax.scan(substep, carry, (poses, targets))
+        return carry, carry.qpos.reshape(-1, 3) + rest
+
+    init = _Carry(
+        qpos=(q - rest).reshape(-1), qvel=qd.reshape(-1), qacc_warmstart=jnp.zeros_like(qd.reshape(-1))
+    )
+    xs = (rigid_poses[:-1], rigid_poses[1:], grasp_targets[:-1], grasp_targets[1:])
+    final, traj = jax.lax.scan(frame, init, xs)
+    traj = jnp.concatenate([q[None], traj], axis=0)
+    return final.qpos.reshape(-1, 3) + rest, final.qvel.reshape(-1, 3), traj
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _batched_rollout(statics: _Statics, model, data0, rest, q, qd, rigid_poses, grasp_targets):
+    """``vmap`` of :func:`_world_rollout` over the leading world axis of ``q .. grasp_targets``.
+
+    Jitted once per (statics, model structure, shapes): scenes of equal structure share it.
+    """
+    fn = functools.partial(_world_rollout, statics, model, data0, rest)
+    q_final, qd_final, traj = jax.vmap(fn)(q, qd, rigid_poses, grasp_targets)
+    return SimState(particle_q=q_final, particle_qd=qd_final), traj
+
+
 class MjxRollout:
     """A compiled, batched, differentiable MJX rollout of one scene (protocol :class:`Rollout`).
 
     Call: ``rollout(state, rigid_poses (B, F+1, 7), grasp_targets (B, F+1, G, 4))`` returns
     ``(final_state, particle_trajectory (B, F+1, P, 3) [m])``.
+
+    Attributes:
+      mjcf: the generated model text; mj_model: the compiled ``mujoco.MjModel``; model: its
+      ``mjx.Model``; rest_positions: ``(P, 3)`` [m] cloth vertices then loose particles.
     """
 
     def __init__(self, scene: SceneSpec, num_worlds: int, num_frames: int, options: MjxOptions):
@@ -279,39 +365,36 @@ class MjxRollout:
         from . import mjx_solver
 
         mjx_solver.check_supported()
+        grasp = np.asarray(scene.grasp_indices, np.int64).reshape(-1)
+        if np.any((grasp < 0) | (grasp >= scene.cloth.num_particles)):
+            raise ValueError(f"grasp_indices must index cloth particles in [0, {scene.cloth.num_particles})")
         self.scene = scene
         self.num_worlds = int(num_worlds)
         self.num_frames = int(num_frames)
         self.options = options
+        self.num_particles = scene.num_particles
         self.mjcf = build_mjcf(scene, options)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.model = mjx.put_model(self.mj_model)
         self.data0 = mjx.make_data(self.model)
-        self.rest_positions = jnp.asarray(
-            np.concatenate(
-                [
-                    np.asarray(scene.cloth.vertices, np.float64).reshape(-1, 3),
-                    np.asarray(scene.loose_particles, np.float64).reshape(-1, 3),
-                ]
-            ),
-            dtype=self.data0.qpos.dtype,
-        )
-        self.grasp_indices = np.asarray(scene.grasp_indices, np.int64).reshape(-1)
-        num_p = scene.num_particles
-        if np.any((self.grasp_indices < 0) | (self.grasp_indices >= scene.cloth.num_particles)):
-            raise ValueError(f"grasp_indices must index cloth particles in [0, {scene.cloth.num_particles})")
-        self.num_particles = num_p
-        masses = np.concatenate(
+        dtype = self.data0.qpos.dtype
+        rest = np.concatenate(
             [
-                np.full(scene.cloth.num_particles, scene.cloth.particle_mass),
-                np.full(num_p - scene.cloth.num_particles, scene.loose_mass),
+                np.asarray(scene.cloth.vertices, np.float64).reshape(-1, 3),
+                np.asarray(scene.loose_particles, np.float64).reshape(-1, 3),
             ]
         )
-        k = scene.grasp_stiffness
-        self._grasp_damping = GRASP_DAMPING_RATIO * 2.0 * np.sqrt(k * masses[self.grasp_indices])
-        self._call = jax.jit(self._batched)
+        self.rest_positions = jnp.asarray(rest, dtype)
+        mass = np.where(grasp < scene.cloth.num_particles, scene.cloth.particle_mass, scene.loose_mass)
+        damping = GRASP_DAMPING_RATIO * 2.0 * np.sqrt(scene.grasp_stiffness * mass)
+        self._statics = _Statics(
+            substeps=int(scene.substeps),
+            grasp_indices=tuple(int(i) for i in grasp),
+            grasp_stiffness=float(scene.grasp_stiffness),
+            grasp_damping=tuple(float(c) for c in damping),
+            checkpoint=bool(options.checkpoint),
+        )
 
-    # -- public ---------------------------------------------------------------------------
     def initial_state(self) -> SimState:
         """Scene rest positions, zero velocities, replicated over the ``B`` worlds."""
         q = jnp.broadcast_to(self.rest_positions, (self.num_worlds,) + self.rest_positions.shape)
@@ -321,82 +404,30 @@ class MjxRollout:
         self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array
     ) -> tuple[SimState, jax.Array]:
         """Run ``num_frames`` frames for every world (shapes in the class docstring)."""
-        b, f, g, p = self.num_worlds, self.num_frames, len(self.grasp_indices), self.num_particles
+        b, f, p = self.num_worlds, self.num_frames, self.num_particles
+        g = len(self._statics.grasp_indices)
         dtype = self.data0.qpos.dtype
         rigid_poses = jnp.asarray(rigid_poses, dtype)
-        grasp_targets = jnp.asarray(grasp_targets, dtype).reshape(b, f + 1, g, 4)
+        grasp_targets = jnp.asarray(grasp_targets, dtype)
         expect = {
-            "state.particle_q": ((b, p, 3), state.particle_q.shape),
-            "state.particle_qd": ((b, p, 3), state.particle_qd.shape),
+            "state.particle_q": ((b, p, 3), jnp.shape(state.particle_q)),
+            "state.particle_qd": ((b, p, 3), jnp.shape(state.particle_qd)),
             "rigid_poses": ((b, f + 1, 7), rigid_poses.shape),
+            "grasp_targets": ((b, f + 1, g, 4), grasp_targets.shape),
         }
         for name, (want, got) in expect.items():
             if tuple(want) != tuple(got):
-                raise ValueError(f"MJX rollout: {name} has shape {got}, expected {want}")
-        return self._call(
+                raise ValueError(f"MJX rollout: {name} has shape {tuple(got)}, expected {want}")
+        return _batched_rollout(
+            self._statics,
             self.model,
             self.data0,
+            self.rest_positions,
             jnp.asarray(state.particle_q, dtype),
             jnp.asarray(state.particle_qd, dtype),
             rigid_poses,
             grasp_targets,
         )
-
-    # -- internals --------------------------------------------------------------------------
-    def _batched(self, model, data0, q, qd, rigid_poses, grasp_targets):
-        fn = functools.partial(self._world, model, data0)
-        q_final, qd_final, traj = jax.vmap(fn)(q, qd, rigid_poses, grasp_targets)
-        return SimState(particle_q=q_final, particle_qd=qd_final), traj
-
-    def _world(self, model, data0, q, qd, rigid_poses, grasp_targets):
-        """One world: ``q, qd (P, 3)``, ``rigid_poses (F+1, 7)``, ``grasp_targets (F+1, G, 4)``."""
-        from . import mjx_solver
-
-        substeps = self.scene.substeps
-        rest = self.rest_positions
-        grasp_dofs = jnp.asarray(
-            (3 * self.grasp_indices[:, None] + np.arange(3)[None, :]).reshape(-1), jnp.int32
-        )
-        grasp_k = self.scene.grasp_stiffness
-        grasp_c = jnp.asarray(self._grasp_damping, q.dtype)[:, None]
-        grasp_idx = jnp.asarray(self.grasp_indices, jnp.int32)
-
-        def substep(carry: _Carry, inputs):
-            pose, target = inputs  # (7,), (G, 4)
-            x = (carry.qpos.reshape(-1, 3) + rest)[grasp_idx]
-            v = carry.qvel.reshape(-1, 3)[grasp_idx]
-            force = target[:, 3:4] * (grasp_k * (target[:, :3] - x) - grasp_c * v)
-            qfrc = jnp.zeros_like(carry.qvel).at[grasp_dofs].add(force.reshape(-1))
-            d = data0.replace(
-                qpos=carry.qpos,
-                qvel=carry.qvel,
-                qacc_warmstart=carry.qacc_warmstart,
-                mocap_pos=pose[None, :3],
-                mocap_quat=_xyzw_to_wxyz(pose[None, 3:]),
-                qfrc_applied=qfrc,
-            )
-            d = mjx_solver.step(model, d)
-            return _Carry(d.qpos, d.qvel, d.qacc_warmstart), None
-
-        substep = jax.checkpoint(substep)
-        fractions = (jnp.arange(substeps, dtype=q.dtype) + 1.0) / substeps
-
-        def frame(carry: _Carry, inputs):
-            pose_a, pose_b, target_a, target_b = inputs
-            poses = geometry.pose_interpolate(pose_a[None], pose_b[None], fractions)
-            targets = target_a[None] + fractions[:, None, None] * (target_b - target_a)[None]
-            carry, _ = jax.lax.scan(substep, carry, (poses, targets))
-            return carry, carry.qpos.reshape(-1, 3) + rest
-
-        init = _Carry(
-            qpos=(q - rest).reshape(-1),
-            qvel=qd.reshape(-1),
-            qacc_warmstart=jnp.zeros_like(qd.reshape(-1)),
-        )
-        xs = (rigid_poses[:-1], rigid_poses[1:], grasp_targets[:-1], grasp_targets[1:])
-        final, traj = jax.lax.scan(frame, init, xs)
-        traj = jnp.concatenate([q[None], traj], axis=0)
-        return final.qpos.reshape(-1, 3) + rest, final.qvel.reshape(-1, 3), traj
 
 
 def check_trajectory(scene: SceneSpec, particle_trajectory, particle_qd=None) -> None:
@@ -434,3 +465,71 @@ def make_backend(**options) -> MjxBackend:
     if "contact_solref" in options and options["contact_solref"] is not None:
         options["contact_solref"] = tuple(float(v) for v in options["contact_solref"])
     return MjxBackend(options=MjxOptions(**options))
+
+
+# ---------------------------------------------------------------------------------------------
+# Small backend-neutral scenes (tests, cross-backend check, benchmarks)
+# ---------------------------------------------------------------------------------------------
+def patch_scene(
+    resolution: int = 4,
+    size: float = 0.1,
+    height: float = 0.02,
+    tool_radius: float = 0.015,
+    num_loose: int = 0,
+    substeps: int = 8,
+    frame_dt: float = 1.0 / 60.0,
+    grasp_corner: bool = True,
+) -> SceneSpec:
+    """A square cloth patch above the ground and a capsule tool: the small scene MJX is made for.
+
+    Args:
+      resolution: particles per side (``resolution^2`` cloth particles).
+      size: side length [m]; height: initial z of the patch [m].
+      tool_radius: radius of the capsule tool [m] (body frame: along x, length ``size``).
+      num_loose: loose spheres on a line above the patch (0 for none).
+      substeps, frame_dt: integration settings [-], [s].
+      grasp_corner: hold particle 0 (else an empty grasp set).
+
+    Returns:
+      A :class:`SceneSpec` with the patch centred at the origin.
+    """
+    from .base import ClothSpec, RigidSpec
+
+    n = int(resolution)
+    u = (np.arange(n) / max(n - 1, 1) - 0.5) * size
+    gx, gy = np.meshgrid(u, u, indexing="ij")
+    vertices = np.stack([gx.ravel(), gy.ravel(), np.full(n * n, height)], axis=-1)
+    index = np.arange(n * n).reshape(n, n)
+    faces = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = index[i, j], index[i + 1, j], index[i + 1, j + 1], index[i, j + 1]
+            faces += [(a, b, c), (a, c, d)] if (i + j) % 2 == 0 else [(a, b, d), (b, c, d)]
+    half = 0.5 * size
+    capsule = np.array([[-half, 0.0, 0.0, half, 0.0, 0.0, tool_radius]])
+    t = np.linspace(0.0, 2.0 * np.pi, 9)[:-1]
+    surface = np.concatenate(
+        [np.stack([np.full_like(t, x), tool_radius * np.cos(t), tool_radius * np.sin(t)], -1) for x in u]
+    )
+    loose = np.stack(
+        [
+            np.linspace(-0.3, 0.3, max(num_loose, 1))[:num_loose] * size,
+            np.zeros(num_loose),
+            np.full(num_loose, height + 0.03),
+        ],
+        axis=-1,
+    ).reshape(-1, 3)
+    return SceneSpec(
+        cloth=ClothSpec(vertices=vertices, faces=np.asarray(faces, np.int32).reshape(-1, 3)),
+        rigid=RigidSpec(
+            capsules=capsule,
+            boxes=np.zeros((0, 10)),
+            surface_points=surface,
+            mesh_vertices=surface,
+            mesh_faces=np.zeros((0, 3), np.int32),
+        ),
+        grasp_indices=np.array([0] if grasp_corner else [], np.int32),
+        substeps=int(substeps),
+        frame_dt=float(frame_dt),
+        loose_particles=loose,
+    )

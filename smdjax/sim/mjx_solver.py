@@ -65,7 +65,9 @@ def check_supported() -> None:
     from mujoco.mjx._src import solver as mjx_solver
 
     modules = {"solver": mjx_solver, "forward": mjx_forward, "sensor": mjx_sensor}
-    missing = [f"{k}.{n}" for k, names in _REQUIRED_PRIVATE.items() for n in names if not hasattr(modules[k], n)]
+    missing = [
+        f"{k}.{n}" for k, names in _REQUIRED_PRIVATE.items() for n in names if not hasattr(modules[k], n)
+    ]
     if missing:
         raise RuntimeError(f"mujoco-mjx {mjx_version} lacks private names used by smdjax: {missing}")
 
