@@ -9,6 +9,7 @@ from .base import Demonstration, SuccessReport, Task, TaskInstance
 # name -> module that registers it (imported on first use, so importing smdjax stays cheap).
 _TASK_MODULES = {
     "racket": "smdjax.tasks.racket",
+    "hanger": "smdjax.tasks.hanger",
 }
 _REGISTRY: dict[str, Task] = {}
 

@@ -1,0 +1,261 @@
+"""Helpers shared by the hanger, book and peanuts tasks (not a task; nothing registered here).
+
+Pure numpy functions: config merging, stage loading, scripted trajectories (smooth pose paths,
+grasp targets with hold weights), the deformable's frame by a rigid fit to its rest shape, user
+mesh hooks, and the *layer test* the success checks use.
+
+The layer test: the simulated cloth has no self-collision, so two layers that lie flat coincide.
+"Between the layers" is therefore judged on surfaces, not on nearest particles: for each query
+point, the height of the upper layer's triangle mesh directly above it (vertical ray, in the
+deformable's frame) must not be below the point, and the lower layer's height below it must not
+be above it (both with a tolerance).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+
+from ..scenes import data_path
+from ..scenes.cloth import ClothMesh
+from ..scenes.primitives import quat_mul, quat_rotate_np, transform_points_np
+
+# Triangles whose xy-projection is smaller than this [m^2] are skipped by the layer test.
+_MIN_PROJECTED_AREA = 1e-10
+
+
+def merge_config(base: dict, override: dict | None) -> dict:
+    """Deep-merge ``override`` into a copy of ``base`` (nested dicts merge, other values replace)."""
+    out = copy.deepcopy(base)
+    for k, v in (override or {}).items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge_config(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def load_stages(task: str) -> list:
+    """The stage list of ``scenes/stages/<task>.json`` (empty if the file does not exist)."""
+    path = data_path("stages", f"{task}.json")
+    if not path.is_file():
+        return []
+    return list(json.loads(path.read_text()).get("stages", []))
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """xyzw quaternion of a rotation by ``yaw`` [rad] about world z."""
+    return np.array([0.0, 0.0, np.sin(0.5 * yaw), np.cos(0.5 * yaw)])
+
+
+def pose(position, quat) -> np.ndarray:
+    """``(7,)`` pose from a position [m] and an xyzw quaternion."""
+    q = np.asarray(quat, np.float64)
+    return np.concatenate([np.asarray(position, np.float64), q / np.linalg.norm(q)])
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose product ``a * b`` (apply ``b`` then ``a``)."""
+    return pose(quat_rotate_np(a[3:], b[:3]) + a[:3], quat_mul(a[3:], b[3:]))
+
+
+def inverse(a: np.ndarray) -> np.ndarray:
+    """Inverse of a pose."""
+    qc = a[3:] * np.array([-1.0, -1.0, -1.0, 1.0])
+    return pose(-quat_rotate_np(qc, a[:3]), qc)
+
+
+def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` rotation matrix of an xyzw quaternion."""
+    return np.stack([quat_rotate_np(q, e) for e in np.eye(3)], axis=1)
+
+
+def matrix_to_quat_np(m: np.ndarray) -> np.ndarray:
+    """xyzw quaternion of a rotation matrix ``(3, 3)``."""
+    tr = np.trace(m)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (m[j, i] + m[i, j]) / s
+        q[k] = (m[k, i] + m[i, k]) / s
+    q = np.asarray(q)
+    return q / np.linalg.norm(q)
+
+
+def smoothstep(n: int) -> np.ndarray:
+    """``(n + 1,)`` smooth ramp from 0 to 1 (zero velocity at both ends)."""
+    s = np.linspace(0.0, 1.0, n + 1)
+    return 0.5 - 0.5 * np.cos(np.pi * s)
+
+
+def interpolate_poses(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    """``(n + 1, 7)`` smooth path from pose ``a`` to ``b``: linear position, slerp rotation."""
+    s = smoothstep(n)
+    qa, qb = a[3:], b[3:] if np.dot(a[3:], b[3:]) >= 0 else -b[3:]
+    angle = np.arccos(np.clip(np.dot(qa, qb), -1.0, 1.0))
+    out = np.zeros((n + 1, 7))
+    for k, t in enumerate(s):
+        if angle < 1e-6:
+            q = (1 - t) * qa + t * qb
+        else:
+            q = (np.sin((1 - t) * angle) * qa + np.sin(t * angle) * qb) / np.sin(angle)
+        out[k] = pose((1 - t) * a[:3] + t * b[:3], q)
+    return out
+
+
+def pose_path(waypoints: list, frames: list) -> np.ndarray:
+    """Concatenate smooth segments: ``waypoints`` ``K`` poses, ``frames`` ``K - 1`` segment lengths.
+
+    Returns ``(sum(frames) + 1, 7)``.
+    """
+    parts = [np.asarray(waypoints[0], np.float64)[None]]
+    for a, b, n in zip(waypoints[:-1], waypoints[1:], frames):
+        parts.append(interpolate_poses(np.asarray(a, np.float64), np.asarray(b, np.float64), int(n))[1:])
+    return np.concatenate(parts)
+
+
+def grasp_schedule(rest: np.ndarray, keyframes: list) -> np.ndarray:
+    """Grasp targets ``(F + 1, G, 4)`` from keyframes of offsets and hold weights.
+
+    Args:
+      rest: ``(G, 3)`` [m] initial positions of the grasped particles.
+      keyframes: list of ``(frames, offset (G, 3) or (3,), weight (G,) or scalar)``: over
+        ``frames`` frames the targets move smoothly from the previous keyframe's offset to
+        ``offset`` (relative to ``rest``) and the weights switch to ``weight`` at the segment's
+        start (weights are 0/1 holds; a released particle keeps its last target). The first
+        keyframe with ``frames == 0`` sets the initial state.
+    """
+    g = rest.shape[0]
+    offset = np.zeros((g, 3))
+    weight = np.zeros(g)
+    rows = []
+    for k, (n, new_offset, new_weight) in enumerate(keyframes):
+        new_offset = np.broadcast_to(np.asarray(new_offset, np.float64), (g, 3))
+        new_weight = np.broadcast_to(np.asarray(new_weight, np.float64), (g,))
+        if k == 0:
+            offset, weight = new_offset.copy(), new_weight.copy()
+            rows.append(np.concatenate([rest + offset, weight[:, None]], 1))
+            continue
+        s = smoothstep(int(n))[1:]
+        for t in s:
+            cur = (1 - t) * offset + t * new_offset
+            rows.append(np.concatenate([rest + cur, new_weight[:, None]], 1))
+        offset, weight = new_offset.copy(), new_weight.copy()
+    return np.asarray(rows, np.float32)
+
+
+def fit_frame(rest_local: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Pose ``(7,)`` that best maps ``rest_local (N, 3)`` (canonical frame) onto ``current (N, 3)``.
+
+    Least-squares rigid fit (Kabsch). For a flat object the canonical frame's z is the up normal.
+    """
+    a = np.asarray(rest_local, np.float64)
+    b = np.asarray(current, np.float64)
+    ca, cb = a.mean(0), b.mean(0)
+    h = (a - ca).T @ (b - cb)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return pose(cb - r @ ca, matrix_to_quat_np(r))
+
+
+def layer_heights(
+    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Heights of a triangle layer straight above and below each point (vertical rays).
+
+    Args:
+      points: ``(N, 3)`` query points; vertices: ``(V, 3)``; faces: ``(F, 3)`` of the layer (same frame).
+
+    Returns:
+      ``(above (N,), below (N,))`` [m]: the highest z of the layer over the point's xy (``-inf`` if
+      the layer does not cover the point's xy), and the lowest (``+inf`` if not covered).
+    """
+    t = vertices[faces]  # (F, 3, 3)
+    a, b, c = t[:, 0, :2], t[:, 1, :2], t[:, 2, :2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    ok = np.abs(det) > _MIN_PROJECTED_AREA
+    a, b, c, det, t = a[ok], b[ok], c[ok], det[ok], t[ok]
+    p = points[:, None, :2]
+    w1 = ((p[..., 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (p[..., 1] - a[:, 1])) / det
+    w2 = ((b[:, 0] - a[:, 0]) * (p[..., 1] - a[:, 1]) - (p[..., 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / det
+    w0 = 1.0 - w1 - w2
+    inside = (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
+    z = w0 * t[:, 0, 2] + w1 * t[:, 1, 2] + w2 * t[:, 2, 2]
+    above = np.where(inside, z, -np.inf).max(axis=1)
+    below = np.where(inside, z, np.inf).min(axis=1)
+    return above, below
+
+
+def between_layers(
+    points: np.ndarray,
+    vertices: np.ndarray,
+    upper_faces: np.ndarray,
+    lower_faces: np.ndarray,
+    tolerance: float,
+) -> np.ndarray:
+    """``(N,)`` bool: the upper layer lies over each point and the lower layer under it.
+
+    Both with slack ``tolerance`` [m]; see :func:`layer_heights`.
+    """
+    up, _ = layer_heights(points, vertices, upper_faces)
+    _, low = layer_heights(points, vertices, lower_faces)
+    return (up >= points[:, 2] - tolerance) & (low <= points[:, 2] + tolerance)
+
+
+def layer_faces(mesh: ClothMesh, layer_vertices: np.ndarray) -> np.ndarray:
+    """Faces of ``mesh`` whose three vertices all belong to ``layer_vertices``."""
+    member = np.zeros(mesh.num_vertices, bool)
+    member[np.asarray(layer_vertices)] = True
+    return mesh.faces[np.all(member[mesh.faces], axis=1)]
+
+
+def angle_deg(u: np.ndarray, v: np.ndarray, unsigned: bool = False) -> float:
+    """Angle [deg] between two vectors (``unsigned``: between the lines, in [0, 90])."""
+    c = float(np.dot(u, v) / max(np.linalg.norm(u) * np.linalg.norm(v), 1e-12))
+    if unsigned:
+        c = abs(c)
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def rigid_points_world(instance, rigid_pose: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` surface points of the instance's rigid body at ``rigid_pose``."""
+    return transform_points_np(np.asarray(rigid_pose, np.float64), instance.scene.rigid.surface_points)
+
+
+def user_meshes(cfg: dict, seed: int):
+    """User mesh hooks: ``(rigid RigidSpec | None, cloth ClothMesh | None)`` from ``cfg``.
+
+    ``cfg["rigid_mesh"]`` / ``cfg["deformable_mesh"]``: ``None`` or a path, or a dict
+    ``{"path", "units", "up_axis", ...}`` (see :mod:`smdjax.meshes`).
+    """
+    from .. import meshes
+
+    def spec(entry):
+        if entry is None:
+            return None
+        if isinstance(entry, (str, bytes)) or hasattr(entry, "__fspath__"):
+            entry = {"path": entry}
+        entry = dict(entry)
+        path = entry.pop("path")
+        units, up = entry.pop("units", "m"), entry.pop("up_axis", "z")
+        return meshes.load_mesh(
+            path, units=units, up_axis=up, drop_degenerate=entry.pop("drop_degenerate", False)
+        ), entry
+
+    rigid = cloth = None
+    r = spec(cfg.get("rigid_mesh"))
+    if r is not None:
+        rigid = meshes.rigid_from_mesh(r[0], seed=seed, **r[1])
+    d = spec(cfg.get("deformable_mesh"))
+    if d is not None:
+        cloth = meshes.cloth_from_mesh(d[0], **d[1])
+    return rigid, cloth

@@ -1,0 +1,316 @@
+"""Insert hanger into shirt (paper task 1).
+
+A shirt (two layers stitched at shoulders and sides, open at collar, hem and sleeves; see
+:mod:`smdjax.scenes.shirt`) lies flat on the table in the shirt frame: hem at x = 0, collar at
+x = length, left side at -y, front layer on top. The hanger (:mod:`smdjax.scenes.hanger`) starts
+hanging from a rod beyond the collar. The scripted demonstration follows the stage list in spirit: robot B
+lifts the right side of the front layer (collar and shoulder band over the hanger's final
+footprint), then the left side; robot A brings the hanger in through the collar, flat, above the
+lifted shoulder seam, lowers it onto the back layer, and the front layer stays held over it at
+the end (as robot A keeps holding the bag opening in the racket task). The simulated cloth has
+no self-collision and only particle contacts (no triangle contacts), so two layers that lie flat
+coincide and a released layer can fall through the thin hanger arms: the demonstration therefore
+lifts the front layer before the hanger passes under it and keeps holding it.
+
+Success (paper appendix: "fully inserted, with its final orientation meeting predefined angular
+constraints"), a pure function of the final particles and hanger pose, in the shirt frame fitted
+to the back layer: a share of at least ``success.inside_fraction`` of the hanger's arm surface
+points lies inside the shirt's outline, under the front layer and over the back layer
+(tolerance ``success.tolerance``); the hook axis is within ``success.max_axis_angle_deg`` of the
+shirt's hem-to-collar axis, the hanger plane within ``success.max_plane_angle_deg`` of the shirt
+plane; the neck is centred (``|y| <= success.max_neck_offset``) and at most
+``success.max_neck_depth`` below the collar.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..scenes import hanger as hanger_scene
+from ..scenes import shirt as shirt_scene
+from ..scenes.primitives import quat_about, quat_mul, transform_points_np
+from ..sim.base import ClothSpec, SceneSpec
+from . import common, register
+from .base import Demonstration, SuccessReport, TaskInstance
+
+# The shirt frame is fitted to the back layer's vertices below this template u (the hem half).
+FRAME_ANCHOR_U = 0.6
+
+DEFAULT_CONFIG = {
+    "seed": 0,
+    "shirt_ranges": dict(shirt_scene.DEFAULT_RANGES),
+    "hanger_ranges": dict(hanger_scene.DEFAULT_RANGES),
+    "cell_size": 0.04,  # cloth resolution [m]
+    "shirt_yaw_range_deg": [-8.0, 8.0],
+    "shirt_offset_range": 0.03,  # [m], uniform in x and y
+    "rod_position": [0.28, 0.0, 0.32],  # rod relative to the collar centre, shirt frame [m]
+    "neck_depth": 0.02,  # neck below the collar edge at the end [m]
+    "insert_clearance": -0.001,  # arm bottom above the back layer's particle tops [m] (<0: press)
+    "entry_gap": 0.14,  # neck distance beyond the collar before sliding in [m]
+    "lift_height": 0.08,  # robot B's lift of the front layer [m]
+    "hover_fraction": 0.8,  # the hanger slides in at this share of the lift height, then descends
+    "lift_pull": -0.02,  # ... and move towards the hem [m] (<0: towards the collar, slackens the seam)
+    "band_half_width_margin": 0.0,  # lifted band reaches this far past the arm tips [m] ...
+    "band_depth_margin": 0.02,  # ... and this far beyond them towards the hem [m]
+    "frames": {"lift": 10, "approach": 16, "insert": 24, "descend": 10, "settle": 10},
+    "rigid_mesh": None,  # optional user meshes (see smdjax.meshes, smdjax.tasks.common.user_meshes)
+    "deformable_mesh": None,
+    "physics": {
+        "substeps": 16,
+        "frame_dt": 1.0 / 30.0,
+        "particle_mass": 0.002,
+        "particle_radius": 0.006,
+        "stretch_stiffness": 60.0,
+        "contact_stiffness": 200.0,
+        "contact_damping": 1.0,
+        "friction": 0.2,
+    },
+    "success": {
+        "inside_fraction": 0.9,  # share of arm surface points inside the shirt
+        "tolerance": 0.006,  # slack of the layer and outline tests [m]
+        "max_axis_angle_deg": 15.0,  # hook axis vs shirt axis
+        "max_plane_angle_deg": 20.0,  # hanger plane vs shirt plane
+        "max_neck_offset": 0.04,  # |y| of the neck in the shirt frame [m]
+        "max_neck_depth": 0.10,  # neck below the collar edge [m]
+    },
+}
+
+
+@register("hanger")
+class HangerTask:
+    name = "hanger"
+
+    def default_config(self) -> dict:
+        return common.merge_config(DEFAULT_CONFIG, None)
+
+    # ------------------------------------------------------------------ scene
+    def build(self, config: dict | None, seed: int | None = None) -> TaskInstance:
+        """Sample a shirt, a hanger and their poses from ``config`` (``seed`` overrides ``config.seed``)."""
+        cfg = common.merge_config(DEFAULT_CONFIG, config)
+        seed = int(cfg["seed"] if seed is None else seed)
+        rng = np.random.default_rng(seed)
+        phys = cfg["physics"]
+        sp = shirt_scene.sample_shirt_params(rng, cfg["shirt_ranges"])
+        hp = hanger_scene.sample_hanger_params(rng, cfg["hanger_ranges"])
+        user_rigid, user_cloth = common.user_meshes(cfg, seed)
+        mesh = user_cloth or shirt_scene.make_shirt(sp, spacing=cfg["cell_size"])
+        rigid = user_rigid or hanger_scene.make_hanger(hp, seed=seed)
+        rigid_regions = hanger_scene.hanger_regions(hp, rigid.surface_points)
+
+        yaw = np.deg2rad(rng.uniform(*cfg["shirt_yaw_range_deg"]))
+        offset = rng.uniform(-1.0, 1.0, 2) * cfg["shirt_offset_range"]
+        # Shirt frame: centred on the table (collar towards +x).
+        shirt_pose = common.pose([offset[0] - 0.5 * sp.length, offset[1], 0.0], common.yaw_quat(yaw))
+        rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
+        vertices = transform_points_np(shirt_pose, rest)
+
+        # Robot B's lift: the front layer's free vertices over the hanger's final footprint (the
+        # collar and the shoulder band under the seam, out to the arm tips plus a margin), one
+        # side at a time: "right" (y > 0) first.
+        x, y = mesh.vertices[:, 0], mesh.vertices[:, 1]
+        front_free = np.setdiff1d(mesh.regions["front"], mesh.regions["seams"])
+        reach = 0.5 * hp.width + cfg["band_half_width_margin"]
+        depth = cfg["neck_depth"] + hp.drop + cfg["band_depth_margin"]
+        band = front_free[(x[front_free] >= sp.length - depth) & (np.abs(y[front_free]) <= reach)]
+        right = np.sort(band[y[band] > 0])
+        left = np.sort(band[y[band] < 0])
+        grasp = np.concatenate([right, left]).astype(np.int32)
+
+        rod = transform_points_np(
+            shirt_pose, np.array([[sp.length, 0.0, 0.0]]) + np.asarray(cfg["rod_position"])
+        )[0]
+        # Hanging: hook up (body x -> world z), plane facing the shirt (body z -> shirt -x).
+        hang = quat_mul(shirt_pose[3:], quat_about([0, 1, 0], -np.pi / 2))
+        rigid_initial = common.pose(rod, hang)
+
+        cloth = ClothSpec(
+            vertices=vertices,
+            faces=mesh.faces,
+            particle_mass=phys["particle_mass"],
+            particle_radius=phys["particle_radius"],
+            stretch_stiffness=phys["stretch_stiffness"],
+        )
+        scene = SceneSpec(
+            cloth=cloth,
+            rigid=rigid,
+            grasp_indices=grasp,
+            frame_dt=phys["frame_dt"],
+            substeps=int(phys["substeps"]),
+            contact_stiffness=phys["contact_stiffness"],
+            contact_damping=phys["contact_damping"],
+            friction=phys["friction"],
+        )
+        regions = dict(mesh.regions)
+        regions["lift_right"], regions["lift_left"] = right.astype(np.int32), left.astype(np.int32)
+        back = mesh.regions["back"]
+        regions["frame_anchor"] = back[mesh.template[back, 0] < FRAME_ANCHOR_U].astype(np.int32)
+        return TaskInstance(
+            name=self.name,
+            seed=seed,
+            params={"shirt": sp.__dict__, "hanger": hp.__dict__, "shirt_pose": shirt_pose.tolist()},
+            scene=scene,
+            deformable_skeleton=mesh.skeleton,
+            deformable_template=mesh.template,
+            regions=regions,
+            rigid_initial_pose=rigid_initial.astype(np.float32),
+            stages=common.load_stages(self.name),
+            extras={
+                "config": cfg,
+                "shirt_params": sp,
+                "hanger_params": hp,
+                "shirt_pose": shirt_pose,
+                "rest_local": rest,
+                "rigid_regions": rigid_regions,
+                "grasp_sides": {"right": np.arange(right.size), "left": right.size + np.arange(left.size)},
+            },
+        )
+
+    # ------------------------------------------------------------ trajectories
+    def demo_final_pose(self, instance: TaskInstance) -> np.ndarray:
+        """Hanger pose at the end of the scripted insertion (flat, centred, neck under the collar)."""
+        cfg, sp = instance.extras["config"], instance.extras["shirt_params"]
+        return self._pose_in_shirt(instance, sp.length - cfg["neck_depth"], 0.0)
+
+    def _insert_height(self, instance: TaskInstance) -> float:
+        cfg, hp = instance.extras["config"], instance.extras["hanger_params"]
+        r = cfg["physics"]["particle_radius"]
+        return 2.0 * r + 1e-4 + cfg["insert_clearance"] + hp.radius
+
+    def _pose_in_shirt(self, instance: TaskInstance, x: float, z_extra: float) -> np.ndarray:
+        local = common.pose([x, 0.0, self._insert_height(instance) + z_extra], [0, 0, 0, 1])
+        return common.compose(instance.extras["shirt_pose"], local)
+
+    def demo_trajectory(self, instance: TaskInstance) -> tuple[np.ndarray, np.ndarray]:
+        """Scripted ``(rigid_poses (F + 1, 7), grasp_targets (F + 1, G, 4))``."""
+        cfg, sp = instance.extras["config"], instance.extras["shirt_params"]
+        fr = cfg["frames"]
+        sides = instance.extras["grasp_sides"]
+        shirt_pose = instance.extras["shirt_pose"]
+        rest = instance.scene.cloth.vertices[instance.scene.grasp_indices]
+        g = rest.shape[0]
+        up = np.zeros((g, 3))
+        lifted = common.quat_rotate_np(shirt_pose[3:], np.array([-cfg["lift_pull"], 0.0, cfg["lift_height"]]))
+        w_none, w_right, w_both = np.zeros(g), np.zeros(g), np.ones(g)
+        w_right[sides["right"]] = 1.0
+        off_right = up.copy()
+        off_right[sides["right"]] = lifted
+        off_both = np.broadcast_to(lifted, (g, 3))
+        w_left = np.zeros(g)
+        w_left[sides["left"]] = 1.0
+        targets = common.grasp_schedule(
+            rest,
+            [
+                (0, up, w_none),
+                (fr["lift"], off_right, w_right),  # lift_collar_right
+                (fr["lift"], off_both, w_both),  # lift_collar_left (held while inserting)
+                (fr["approach"] + fr["insert"] + fr["descend"], off_both, w_both),  # insert
+                (fr["settle"], off_both, w_both),  # hold: the front layer stays lifted over the arms
+            ],
+        )
+        start = np.asarray(instance.rigid_initial_pose, np.float64)
+        hover = cfg["hover_fraction"] * cfg["lift_height"] - self._insert_height(instance)
+        entry = self._pose_in_shirt(instance, sp.length + cfg["entry_gap"], hover)
+        above_entry = self._pose_in_shirt(instance, sp.length + cfg["entry_gap"], hover + 0.05)
+        inside = self._pose_in_shirt(instance, sp.length - cfg["neck_depth"], hover)
+        end = self.demo_final_pose(instance)
+        poses = common.pose_path(
+            [start, above_entry, entry, inside, end, end],
+            [2 * fr["lift"], fr["approach"], fr["insert"], fr["descend"], fr["settle"]],
+        )
+        assert poses.shape[0] == targets.shape[0], (poses.shape, targets.shape)
+        return poses.astype(np.float32), targets
+
+    def demonstrate(self, instance: TaskInstance, backend) -> Demonstration:
+        """Scripted expert (see module doc); returns the final relative pose T_rd and the success report."""
+        import jax.numpy as jnp
+
+        from ..sim.newton import check_health
+
+        poses, targets = self.demo_trajectory(instance)
+        rollout = backend.make_rollout(instance.scene, 1, poses.shape[0] - 1)
+        _, trajectory = rollout(rollout.initial_state(), jnp.asarray(poses[None]), jnp.asarray(targets[None]))
+        trajectory = np.asarray(trajectory[0])
+        check_health(trajectory[None], instance.scene)
+        final_q = trajectory[-1]
+        frame = self.deformable_frame(final_q, instance)
+        relative = common.compose(common.inverse(frame), np.asarray(poses[-1], np.float64))
+        return Demonstration(
+            rigid_poses=poses,
+            grasp_targets=targets,
+            particle_trajectory=trajectory,
+            final_relative_pose=relative.astype(np.float32),
+            success=self.success(instance, final_q, poses[-1]),
+        )
+
+    # ---------------------------------------------------------------- checks
+    def deformable_frame(self, particle_q: np.ndarray, instance: TaskInstance) -> np.ndarray:
+        """Shirt frame ``(7,)``: rigid fit of the back layer's hem half (region ``frame_anchor``,
+        template u < :data:`FRAME_ANCHOR_U`, away from the lifted shoulders) to its rest shape;
+        hem at x = 0, collar at x = length, z up."""
+        back = instance.regions["frame_anchor"]
+        rest = instance.extras["rest_local"]
+        return common.fit_frame(rest[back], np.asarray(particle_q, np.float64)[back]).astype(np.float32)
+
+    def success(
+        self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray
+    ) -> SuccessReport:
+        """Hanger inside the shirt and aligned (see module doc); a pure function of the final state."""
+        cfg = instance.extras["config"]["success"]
+        sp = instance.extras["shirt_params"]
+        tol = cfg["tolerance"]
+        q = np.asarray(particle_q, np.float64)[: instance.scene.cloth.num_particles]
+        frame = self.deformable_frame(q, instance).astype(np.float64)
+        inv = common.inverse(frame)
+        local_q = transform_points_np(inv, q)
+        rig = instance.extras["rigid_regions"]
+        arms = np.concatenate([rig["arm_left"], rig["arm_right"]])
+        pts = transform_points_np(inv, common.rigid_points_world(instance, rigid_pose)[arms])
+        mesh_faces = instance.scene.cloth.faces
+        regions = instance.regions
+        member_front = np.zeros(q.shape[0], bool)
+        member_front[regions["front"]] = True
+        member_back = np.zeros(q.shape[0], bool)
+        member_back[regions["back"]] = True
+        front_faces = mesh_faces[np.all(member_front[mesh_faces], axis=1)]
+        back_faces = mesh_faces[np.all(member_back[mesh_faces], axis=1)]
+        half, span = 0.5 * sp.body_width, 0.5 * sp.body_width + sp.sleeve_length
+        x, y = pts[:, 0], pts[:, 1]
+        sleeve_zone = x >= sp.length - sp.sleeve_width
+        in_outline = (
+            (x >= -tol) & (x <= sp.length + tol) & (np.abs(y) <= np.where(sleeve_zone, span, half) + tol)
+        )
+        inside = in_outline & common.between_layers(pts, local_q, front_faces, back_faces, tol)
+        fraction = float(inside.mean())
+
+        rot = common.quat_to_matrix_np(common.quat_mul(inv[3:], np.asarray(rigid_pose, np.float64)[3:]))
+        axis_angle = common.angle_deg(rot[:, 0], np.array([1.0, 0.0, 0.0]))
+        plane_angle = common.angle_deg(rot[:, 2], np.array([0.0, 0.0, 1.0]), unsigned=True)
+        neck = transform_points_np(inv, np.asarray(rigid_pose, np.float64)[None, :3])[0]
+        neck_offset, neck_depth = abs(float(neck[1])), float(sp.length - neck[0])
+        need, ax_max, pl_max = cfg["inside_fraction"], cfg["max_axis_angle_deg"], cfg["max_plane_angle_deg"]
+        off_max, depth_max = cfg["max_neck_offset"], cfg["max_neck_depth"]
+        checks = [
+            (
+                fraction >= need,
+                f"only {fraction:.0%} of the hanger's arms are inside the shirt (need {need:.0%})",
+            ),
+            (axis_angle <= ax_max, f"hook axis {axis_angle:.1f} deg off the shirt axis (max {ax_max})"),
+            (plane_angle <= pl_max, f"hanger plane {plane_angle:.1f} deg off the shirt plane (max {pl_max})"),
+            (neck_offset <= off_max, f"neck {neck_offset:.3f} m off the shirt's centre line (max {off_max})"),
+            (
+                -tol <= neck_depth <= depth_max,
+                f"neck {neck_depth:.3f} m below the collar (allowed 0..{depth_max})",
+            ),
+        ]
+        reasons = [msg for ok, msg in checks if not ok]
+        return SuccessReport(
+            success=not reasons,
+            reason="; ".join(reasons) or "hanger fully inside the shirt and aligned",
+            metrics={
+                "inside_fraction": fraction,
+                "axis_angle_deg": axis_angle,
+                "plane_angle_deg": plane_angle,
+                "neck_offset_m": neck_offset,
+                "neck_depth_m": neck_depth,
+            },
+        )
