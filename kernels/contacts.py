@@ -56,12 +56,13 @@ def box_distance(x: wp.vec3, center: wp.vec3, rot: wp.quat, half: wp.vec3):
     outside = wp.vec3(wp.max(q[0], 0.0), wp.max(q[1], 0.0), wp.max(q[2], 0.0))
     out_len = wp.length(outside)
     n_local = wp.vec3(0.0, 0.0, 1.0)
-    dist = float(0.0)
+    dist = 0.0
     if out_len > 1.0e-9:
         dist = out_len
-        n_local = wp.vec3(
-            wp.sign(local[0]) * outside[0], wp.sign(local[1]) * outside[1], wp.sign(local[2]) * outside[2]
-        ) / out_len
+        n_local = (
+            wp.vec3(wp.sign(local[0]) * outside[0], wp.sign(local[1]) * outside[1], wp.sign(local[2]) * outside[2])
+            / out_len
+        )
     else:
         # inside: push out through the nearest face
         dist = wp.max(q[0], wp.max(q[1], q[2]))

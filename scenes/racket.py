@@ -114,7 +114,9 @@ def make_racket(params: RacketParams, num_surface_points: int = 600, seed: int =
     # surface samples: frame ring, string bed (ellipse disc), throat and handle
     n_ring = num_surface_points // 3
     t = rng.uniform(0, 2 * np.pi, n_ring)
-    ring_pts = head_center + np.stack([a * np.cos(t), b * np.sin(t), rng.uniform(-1, 1, n_ring) * params.frame_radius], 1)
+    ring_pts = head_center + np.stack(
+        [a * np.cos(t), b * np.sin(t), rng.uniform(-1, 1, n_ring) * params.frame_radius], 1
+    )
     n_bed = num_surface_points // 3
     rr = np.sqrt(rng.uniform(0, 1, n_bed))
     tb = rng.uniform(0, 2 * np.pi, n_bed)

@@ -202,9 +202,7 @@ def farthest_point_sampling(
     return indices
 
 
-def knn(
-    query: jax.Array, points: jax.Array, k: int, mask: jax.Array | None = None
-) -> tuple[jax.Array, jax.Array]:
+def knn(query: jax.Array, points: jax.Array, k: int, mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """k nearest neighbours by brute force.
 
     Args:
@@ -273,7 +271,38 @@ def triangle_quality(p1: jax.Array, p2: jax.Array, p3: jax.Array) -> jax.Array:
     ``4 sqrt(3) area / (sum of squared edge lengths)``.
     """
     area = 0.5 * jnp.linalg.norm(plane_cross(p1, p2, p3), axis=-1)
-    edges = (
-        jnp.sum((p2 - p1) ** 2, axis=-1) + jnp.sum((p3 - p2) ** 2, axis=-1) + jnp.sum((p1 - p3) ** 2, axis=-1)
-    )
+    edges = jnp.sum((p2 - p1) ** 2, axis=-1) + jnp.sum((p3 - p2) ** 2, axis=-1) + jnp.sum((p1 - p3) ** 2, axis=-1)
     return 4.0 * jnp.sqrt(3.0) * area / jnp.maximum(edges, 1e-30)
+
+
+def fit_rigid_transform(body_points: jax.Array, world_points: jax.Array) -> jax.Array:
+    """Least-squares pose ``(7,)`` mapping ``body_points (N, 3)`` onto ``world_points (N, 3)`` (Kabsch).
+
+    Needs ``N >= 3`` non-collinear points; reflections are excluded.
+    """
+    p = jnp.asarray(body_points)
+    q = jnp.asarray(world_points)
+    pc, qc = p.mean(0), q.mean(0)
+    h = (p - pc).T @ (q - qc)
+    u, _, vt = jnp.linalg.svd(h)
+    d = jnp.sign(jnp.linalg.det(vt.T @ u.T))
+    rot = vt.T @ jnp.diag(jnp.array([1.0, 1.0, d])) @ u.T
+    return jnp.concatenate([qc - rot @ pc, matrix_to_quat(rot)])
+
+
+def matrix_to_quat(m: jax.Array) -> jax.Array:
+    """xyzw unit quaternion of a rotation matrix ``(3, 3)`` (branch on the largest component)."""
+    m = jnp.asarray(m)
+    t = jnp.trace(m)
+    cands = jnp.stack(
+        [
+            jnp.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], 1.0 + t]),
+            jnp.array([1.0 + m[0, 0] - m[1, 1] - m[2, 2], m[0, 1] + m[1, 0], m[0, 2] + m[2, 0], m[2, 1] - m[1, 2]]),
+            jnp.array([m[0, 1] + m[1, 0], 1.0 + m[1, 1] - m[0, 0] - m[2, 2], m[1, 2] + m[2, 1], m[0, 2] - m[2, 0]]),
+            jnp.array([m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1.0 + m[2, 2] - m[0, 0] - m[1, 1], m[1, 0] - m[0, 1]]),
+        ]
+    )
+    diag = jnp.array([t, m[0, 0], m[1, 1], m[2, 2]])
+    q = cands[jnp.argmax(diag)]
+    q = q / jnp.linalg.norm(q)
+    return jnp.where(q[3] < 0, -q, q)

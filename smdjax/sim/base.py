@@ -159,9 +159,7 @@ class Rollout(Protocol):
     def initial_state(self) -> SimState:
         """The scene's initial state replicated over the ``B`` worlds."""
 
-    def __call__(
-        self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array
-    ) -> tuple[SimState, jax.Array]:
+    def __call__(self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array) -> tuple[SimState, jax.Array]:
         """Run ``num_frames`` frames; returns ``(final_state, particle_trajectory)``."""
 
 

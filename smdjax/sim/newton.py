@@ -22,10 +22,9 @@ import threading
 
 import jax
 import jax.numpy as jnp
+import newton
 import numpy as np
 import warp as wp
-
-import newton
 
 from ..kernels import contacts as contact_kernels
 from .base import SceneSpec, SimState, SimulationError
@@ -161,7 +160,13 @@ class _WarpRollout:
         wp.launch(
             contact_kernels.ground_contact,
             dim=n,
-            inputs=[state_in.particle_q, state_in.particle_qd, self.model.particle_radius, scene.ground_height, *contact],
+            inputs=[
+                state_in.particle_q,
+                state_in.particle_qd,
+                self.model.particle_radius,
+                scene.ground_height,
+                *contact,
+            ],
             outputs=[state_in.particle_f],
         )
         for kernel, prims, count in (
@@ -251,9 +256,7 @@ class _WarpRollout:
 
     def ensure_forward(self, q0, qd0, poses, targets):
         current = tuple(a.numpy() for a in (q0, qd0, poses, targets))
-        if self.last_inputs is None or not all(
-            np.array_equal(a, b) for a, b in zip(current, self.last_inputs)
-        ):
+        if self.last_inputs is None or not all(np.array_equal(a, b) for a, b in zip(current, self.last_inputs)):
             self.run_forward(q0, qd0, poses, targets)
 
     def run_backward(self, trajectory_grad, final_qd_grad):

@@ -10,6 +10,7 @@ from .base import Demonstration, SuccessReport, Task, TaskInstance
 _TASK_MODULES = {
     "racket": "smdjax.tasks.racket",
     "hanger": "smdjax.tasks.hanger",
+    "book": "smdjax.tasks.book",
 }
 _REGISTRY: dict[str, Task] = {}
 
@@ -36,4 +37,12 @@ def get_task(name: str) -> Task:
     return _REGISTRY[name]
 
 
-__all__ = ["Demonstration", "SuccessReport", "Task", "TaskInstance", "get_task", "register", "registered_tasks"]
+__all__ = [
+    "Demonstration",
+    "SuccessReport",
+    "Task",
+    "TaskInstance",
+    "get_task",
+    "register",
+    "registered_tasks",
+]

@@ -108,7 +108,8 @@ class RacketTask:
         width = params.head_width + cfg["bag_margin_width"]
         cells_x = max(4, int(round(length / cfg["cell_size"])))
         cells_y = max(4, int(round(width / cfg["cell_size"])))
-        mesh = make_pocket(length, width, cells_x, cells_y, layer_gap=cfg["bag_puff"], skeleton_shape=(5, 4), padded=True
+        mesh = make_pocket(
+            length, width, cells_x, cells_y, layer_gap=cfg["bag_puff"], skeleton_shape=(5, 4), padded=True
         )
 
         yaw = np.deg2rad(rng.uniform(*cfg["bag_yaw_range_deg"]))
@@ -151,7 +152,12 @@ class RacketTask:
         return TaskInstance(
             name=self.name,
             seed=seed,
-            params={"racket": params.__dict__, "bag_length": length, "bag_width": width, "bag_pose": bag_pose.tolist()},
+            params={
+                "racket": params.__dict__,
+                "bag_length": length,
+                "bag_width": width,
+                "bag_pose": bag_pose.tolist(),
+            },
             scene=scene,
             deformable_skeleton=mesh.skeleton,
             deformable_template=mesh.template,
@@ -191,7 +197,9 @@ class RacketTask:
         cfg = instance.extras["config"]
         bag_pose = jnp.asarray(instance.extras["bag_pose"])
         end = jnp.asarray(self.demo_final_pose(instance))
-        entry_local = jnp.array([instance.params["bag_length"] + 0.02 + instance.extras["tip"], 0.0, cfg["insert_height"]])
+        entry_local = jnp.array(
+            [instance.params["bag_length"] + 0.02 + instance.extras["tip"], 0.0, cfg["insert_height"]]
+        )
         entry = jnp.concatenate([geometry.transform_points(bag_pose, entry_local[None])[0], end[3:]])
         n_align = max(1, num_frames // 4)
         s1 = jnp.linspace(0.0, 1.0, n_align + 1)[1:]

@@ -1,0 +1,36 @@
+# Main job: python experiments/optimize.py task=racket [dotted overrides, e.g. optim.steps=30]
+defaults:
+  - _self_
+
+task: racket
+seed: 0          # execution instance (task.seed)
+demo:
+  seed: 0        # demonstration instance; differs from seed for one-shot transfer
+task_config: {}  # overrides of the task's DEFAULT_CONFIG (e.g. task_config.subtype=badminton)
+sim:
+  backend: newton
+planner: offline
+sparse:
+  num_rigid_keypoints: 40
+  tau: 0.05
+  num_pairs: 4
+closed_loop:
+  horizon_frames: 30
+  chunk_frames: 15
+  lift_frames: 10
+optim:
+  steps: 15
+  learning_rate: 0.005
+  final_learning_rate: 0.001
+  num_waypoints: 3
+  restarts: 4
+  smoothing_std: 0.01
+  w_pos: 1.0
+  w_ori: 0.1
+output_dir: outputs
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,254 @@
+"""Gradient optimisation of end-effector waypoints through a differentiable rollout (paper eq. 6).
+
+Decision variables: ``K`` waypoints of the rigid body's pose, each a tangent-space offset
+``delta_k (6,) = [dp [m], dw [rad]]`` from a reference waypoint (see ``smdjax.geometry``). The
+rollout's rigid-pose input is the piecewise geodesic interpolation from the current pose through the
+waypoints, reached at evenly spaced frames. ``B`` restarts run as ``B`` simulator worlds in one
+rollout call; the best one is executed.
+
+Loss per world (all terms jit-compiled JAX):
+
+    w_pos c_pos + w_ori c_ori            on C_sparse at the final frame
+                                          (k_r = phi_r(P_ee): rigid transform of the final pose;
+                                           k_d = tracked deformable keypoints from the rollout)
+  + w_smooth sum_k |delta_k - delta_{k-1}|^2  (smooth, short motions)
+  + w_table sum relu(z_min - z(k_r))^2       (keep the rigid body above the table)
+
+The loss landscape through frictional cloth contact is rough at millimetre scale (gradients are
+exact but locally erratic), so the optimiser follows a *smoothed* gradient: the ``B`` worlds of one
+rollout evaluate the same waypoints under fixed Gaussian perturbations (std ``smoothing_std``,
+world 0 unperturbed) and the objective is their mean (randomised smoothing with common random
+numbers). The iterate with the lowest unperturbed loss is returned.
+
+Optimiser: optax ``clip_by_global_norm -> adam`` under ``apply_if_finite`` (a NaN/inf gradient
+skips the update instead of corrupting the iterate; repeated failures raise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .. import costs, geometry
+from ..sim.base import Rollout, SimState
+
+
+class OptimizationError(RuntimeError):
+    """The optimiser could not produce a finite solution."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """Static options of the waypoint optimiser (hashable; plain values)."""
+
+    steps: int = 15
+    learning_rate: float = 0.005
+    final_learning_rate: float = 0.001
+    num_waypoints: int = 3
+    restarts: int = 4  # worlds per rollout (smoothing samples)
+    smoothing_std: float = 0.01  # [m] / [rad] std of the smoothing perturbations
+    clip_norm: float = 1.0
+    w_pos: float = 1.0
+    w_ori: float = 0.1
+    w_smooth: float = 0.05
+    w_table: float = 50.0
+    table_clearance: float = 0.015  # [m] lowest allowed keypoint height
+    seed: int = 0
+    max_nonfinite: int = 5
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class KeypointProblem:
+    """Arrays of one interaction stage's constraint (traced values, not options).
+
+    Attributes:
+      rigid_body_points: ``(N_s, 3)`` [m] C_sparse rigid keypoints in the rigid body frame.
+      deformable_particles: ``(N_s,)`` int32 particle indices of the C_sparse deformable keypoints.
+      deformable_offsets: ``(N_s, 3)`` [m] correction added to the simulated deformable keypoints
+        (observed minus model position at the start; zero in privileged mode).
+      plane_order: ``(3,)`` int32 triple spanning the directional planes.
+      table_points: ``(M, 3)`` [m] rigid body-frame points kept above the table.
+    """
+
+    rigid_body_points: np.ndarray
+    deformable_particles: np.ndarray
+    deformable_offsets: np.ndarray
+    plane_order: np.ndarray
+    table_points: np.ndarray
+
+
+def waypoint_frames(num_frames: int, num_waypoints: int) -> np.ndarray:
+    """Frames ``(K,)`` at which the K waypoints are reached (the last one at ``num_frames``)."""
+    return np.round(np.linspace(0, num_frames, num_waypoints + 1)[1:]).astype(np.int32)
+
+
+def interpolate_waypoints(start_pose: jax.Array, waypoints: jax.Array, num_frames: int) -> jax.Array:
+    """Per-frame poses ``(..., F + 1, 7)`` from ``start_pose (..., 7)`` through ``waypoints (..., K, 7)``."""
+    k = waypoints.shape[-2]
+    knots = jnp.concatenate([start_pose[..., None, :], waypoints], axis=-2)
+    frames = np.concatenate([[0], waypoint_frames(num_frames, k)])
+    f = np.arange(num_frames + 1)
+    seg = np.clip(np.searchsorted(frames, f, side="right") - 1, 0, k - 1)
+    t = (f - frames[seg]) / np.maximum(frames[seg + 1] - frames[seg], 1)
+    a = knots[..., seg, :]
+    b = knots[..., seg + 1, :]
+    return geometry.pose_interpolate(a, b, jnp.asarray(t, a.dtype))
+
+
+def stage_loss(
+    deltas: jax.Array,
+    reference: jax.Array,
+    start_pose: jax.Array,
+    state: SimState,
+    grasp_targets: jax.Array,
+    problem: KeypointProblem,
+    rollout: Rollout,
+    config: OptimConfig,
+) -> tuple[jax.Array, dict]:
+    """Total loss (sum over worlds) and per-world terms for waypoint offsets ``deltas (B, K, 6)``."""
+    waypoints = geometry.pose_retract(reference, deltas)
+    poses = interpolate_waypoints(jnp.broadcast_to(start_pose, deltas.shape[:1] + (7,)), waypoints, rollout.num_frames)
+    _, trajectory = rollout(state, poses, grasp_targets)
+    final_pose = poses[:, -1]
+    rigid_kp = geometry.transform_points(final_pose, jnp.asarray(problem.rigid_body_points))
+    deform_kp = trajectory[:, -1][:, problem.deformable_particles] + problem.deformable_offsets
+
+    def per_world(rk, dk):
+        return costs.keypoint_cost(rk, dk, jnp.asarray(problem.plane_order), config.w_pos, config.w_ori)
+
+    cost, terms = jax.vmap(per_world)(rigid_kp, deform_kp)
+    steps = jnp.diff(jnp.concatenate([jnp.zeros_like(deltas[:, :1]), deltas], axis=1), axis=1)
+    smooth = jnp.sum(steps**2, axis=(1, 2))
+    low = geometry.transform_points(waypoints, jnp.asarray(problem.table_points)[None])[..., 2]
+    table = jnp.sum(jax.nn.relu(config.table_clearance - low) ** 2, axis=(1, 2))
+    per_world_loss = cost + config.w_smooth * smooth + config.w_table * table
+    terms = dict(terms, loss=per_world_loss, smooth=smooth, table=table)
+    return jnp.sum(per_world_loss), terms
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimResult:
+    """Best waypoints and the optimisation record.
+
+    Attributes:
+      poses: ``(F + 1, 7)`` per-frame poses of the best restart.
+      waypoints: ``(K, 7)`` its waypoints; deltas: ``(K, 6)`` the best offsets.
+      best_world: 0 (the unperturbed world); loss_history: ``(steps, B)`` per-world losses.
+      terms: final per-world loss terms (c_pos [m], c_ori [rad], ...) of the best restart.
+      wall_time: [s].
+    """
+
+    poses: np.ndarray
+    waypoints: np.ndarray
+    deltas: np.ndarray
+    best_world: int
+    loss_history: np.ndarray
+    terms: dict
+    wall_time: float
+
+
+def make_optimizer(config: OptimConfig) -> optax.GradientTransformation:
+    schedule = optax.cosine_decay_schedule(
+        config.learning_rate, config.steps, alpha=config.final_learning_rate / config.learning_rate
+    )
+    return optax.apply_if_finite(
+        optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(schedule)),
+        max_consecutive_errors=config.max_nonfinite,
+    )
+
+
+def smoothed_loss(delta, noise, reference, start_pose, state, grasp_targets, problem, rollout, config):
+    """Mean of :func:`stage_loss` over the worlds for one waypoint offset ``delta (K, 6)`` perturbed by
+    ``noise (B, K, 6)``."""
+    total, terms = stage_loss(
+        delta[None] + noise, reference, start_pose, state, grasp_targets, problem, rollout, config
+    )
+    return total / noise.shape[0], terms
+
+
+def make_stage_step(rollout: Rollout, config: OptimConfig) -> Callable:
+    """A jitted ``step(delta, opt_state, noise, reference, start_pose, state, targets, problem)``; build once."""
+    optimizer = make_optimizer(config)
+
+    def step(delta, opt_state, noise, reference, start_pose, state, grasp_targets, problem):
+        (loss, terms), grads = jax.value_and_grad(smoothed_loss, has_aux=True)(
+            delta, noise, reference, start_pose, state, grasp_targets, problem, rollout, config
+        )
+        updates, opt_state = optimizer.update(grads, opt_state, delta)
+        return optax.apply_updates(delta, updates), opt_state, loss, terms
+
+    return jax.jit(step), optimizer
+
+
+def optimize_stage(
+    rollout: Rollout,
+    state: SimState,
+    start_pose: np.ndarray,
+    reference: np.ndarray,
+    grasp_targets: np.ndarray,
+    problem: KeypointProblem,
+    config: OptimConfig,
+    init_deltas: np.ndarray | None = None,
+    step_fn: tuple | None = None,
+    progress: Callable[[int, float], None] | None = None,
+) -> OptimResult:
+    """Optimise waypoint offsets for one horizon (``rollout.num_frames`` frames, ``B = rollout.num_worlds``).
+
+    Args:
+      state: ``SimState`` with ``B`` worlds (all the current state).
+      start_pose: ``(7,)`` current rigid pose; reference: ``(K, 7)`` reference waypoints.
+      grasp_targets: ``(B, F + 1, G, 4)`` robot A's targets over the horizon.
+      init_deltas: ``(K, 6)`` warm start.
+      step_fn: the result of :func:`make_stage_step` to reuse its compilation.
+    """
+    t0 = time.perf_counter()
+    b = rollout.num_worlds
+    k = reference.shape[0]
+    rng = np.random.default_rng(config.seed)
+    delta = jnp.zeros((k, 6), jnp.float32) if init_deltas is None else jnp.asarray(init_deltas, jnp.float32)
+    noise = rng.normal(scale=config.smoothing_std, size=(b, k, 6)).astype(np.float32)
+    noise[0] = 0.0  # world 0 evaluates the iterate itself
+    noise = jnp.asarray(noise)
+    step, optimizer = step_fn or make_stage_step(rollout, config)
+    opt_state = optimizer.init(delta)
+    args = (
+        jnp.asarray(reference, jnp.float32),
+        jnp.asarray(start_pose, jnp.float32),
+        state,
+        jnp.asarray(grasp_targets, jnp.float32),
+        jax.tree_util.tree_map(jnp.asarray, problem),
+    )
+    history = []
+    best_delta, best_loss, best_terms = np.asarray(delta), np.inf, None
+    for i in range(config.steps):
+        new_delta, opt_state, _, terms = step(delta, opt_state, noise, *args)
+        per_world = np.asarray(terms["loss"])
+        if not np.isfinite(per_world[0]) and i == 0:
+            raise OptimizationError("the initial loss is not finite: check the keypoints and the rollout")
+        if per_world[0] < best_loss:
+            best_delta, best_loss = np.asarray(delta), float(per_world[0])
+            best_terms = {key: float(np.asarray(v)[0]) for key, v in terms.items()}
+        history.append(per_world)
+        if progress is not None:
+            progress(i, float(per_world[0]))
+        delta = new_delta
+    if best_terms is None:
+        raise OptimizationError("every iterate had a non-finite loss")
+    waypoints = geometry.pose_retract(args[0], jnp.asarray(best_delta))
+    poses = interpolate_waypoints(args[1], waypoints, rollout.num_frames)
+    return OptimResult(
+        poses=np.asarray(poses),
+        waypoints=np.asarray(waypoints),
+        deltas=best_delta,
+        best_world=0,
+        loss_history=np.asarray(history),
+        terms=best_terms,
+        wall_time=time.perf_counter() - t0,
+    )

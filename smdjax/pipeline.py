@@ -1,0 +1,286 @@
+"""One episode end to end: demonstration -> C_sparse -> plan -> stages -> success.
+
+``run_episode(config)`` is the library call behind ``experiments/optimize.py``. It returns an
+:class:`EpisodeRecord` (JSON-serialisable summary plus arrays for figures) and never hides a failure:
+each failure is recorded with the module that caused it (the paper's error breakdown: ``plan``,
+``sparse``, ``dense``, ``rigid_tracking``, ``optimization``, ``other``).
+
+Observation mode of this version: ``privileged`` (deformable keypoints are read from the
+simulator's particles at the skeleton indices); the summary says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import costs, geometry, sparse
+from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage
+from .sim import get_backend
+from .sim.base import SimState
+from .sim.newton import check_health
+from .tasks import get_task
+
+ERROR_MODULES = ("plan", "sparse", "dense", "rigid_tracking", "optimization", "other")
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+    """Plain options of one episode (the Hydra config maps onto this)."""
+
+    task: str = "racket"
+    task_config: dict = dataclasses.field(default_factory=dict)
+    seed: int = 0  # execution instance
+    demo_seed: int = 0  # demonstration instance (differs from seed: one-shot transfer)
+    backend: str = "newton"
+    planner: str = "offline"
+    num_rigid_keypoints: int = 40
+    tau: float = 0.05  # [m]
+    num_pairs: int = 4
+    horizon_frames: int = 30
+    chunk_frames: int = 15
+    lift_frames: int = 10
+    grasp_count: int = 3
+    observation: str = "privileged"
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    summary: dict
+    executed_trajectory: np.ndarray  # (T + 1, P, 3) [m]
+    executed_poses: np.ndarray  # (T + 1, 7)
+    loss_history: list  # one (steps, B) array per replan
+    rigid_keypoints_body: np.ndarray  # K_r (N_r, 3) body frame
+    deformable_skeleton: np.ndarray  # K_d particle indices (N_d,)
+    correspondences: sparse.SparseCorrespondences | None
+    demo_trajectory: np.ndarray | None
+    demo_poses: np.ndarray | None
+    instance: object
+
+
+def _transfer_rigid_points(points_body: np.ndarray, source_surface: np.ndarray, target_surface: np.ndarray):
+    """Map body-frame rigid keypoints to another object of the family by normalised bounding-box
+    coordinates, snapped to the nearest target surface sample (a template transfer)."""
+    lo_s, hi_s = source_surface.min(0), source_surface.max(0)
+    lo_t, hi_t = target_surface.min(0), target_surface.max(0)
+    u = (points_body - lo_s) / np.maximum(hi_s - lo_s, 1e-9)
+    mapped = lo_t + u * (hi_t - lo_t)
+    d2 = ((mapped[:, None] - target_surface[None]) ** 2).sum(-1)
+    return target_surface[np.argmin(d2, axis=1)]
+
+
+def _grasp_particles(instance, keypoint_particle: int, count: int) -> np.ndarray:
+    """The ``count`` opening particles nearest to the planned grasp keypoint (robot A's gripper width)."""
+    region = None
+    for name, idx in instance.regions.items():
+        if keypoint_particle in set(np.asarray(idx).tolist()) and name.startswith("opening"):
+            region = np.asarray(idx)
+            break
+    if region is None:
+        region = np.arange(instance.scene.cloth.num_particles)
+    x = instance.scene.cloth.vertices
+    d = np.linalg.norm(x[region] - x[keypoint_particle], axis=1)
+    return np.sort(region[np.argsort(d)[:count]]).astype(np.int32)
+
+
+def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | None = None) -> EpisodeRecord:
+    """Run one episode; see the module docstring. ``progress(stage, fraction)`` reports progress."""
+    t_start = time.perf_counter()
+    say = progress or (lambda *_: None)
+    task = get_task(config.task)
+    backend = get_backend(config.backend)
+    failure = None
+    summary: dict = {
+        "task": config.task,
+        "seed": config.seed,
+        "demo_seed": config.demo_seed,
+        "backend": config.backend,
+        "observation": config.observation,
+    }
+
+    # --- demonstration and sparse correspondences ---------------------------------------
+    say("demonstration", 0.0)
+    demo_instance = task.build(config.task_config, config.demo_seed)
+    demo = task.demonstrate(demo_instance, backend)
+    summary["demo_success"] = bool(demo.success.success)
+    surface = demo_instance.scene.rigid.surface_points
+    kr_idx = sparse.rigid_keypoints(surface, config.num_rigid_keypoints)
+    kr_body = surface[kr_idx]
+    kd_idx = sparse.check_deformable_keypoints(demo_instance.deformable_skeleton)
+    demo_final_pose = jnp.asarray(demo.rigid_poses[-1])
+    kr_world = np.asarray(geometry.transform_points(demo_final_pose, jnp.asarray(kr_body)))
+    kd_world = demo.particle_trajectory[-1][kd_idx]
+    try:
+        corr = sparse.sparse_correspondences(kr_world, kd_world, kr_body, config.tau, config.num_pairs)
+    except sparse.DegenerateKeypointsError as err:
+        summary.update(success=False, failure_module="sparse", failure=str(err))
+        raise
+
+    # --- execution instance (one-shot transfer when the seeds differ) ------------------------
+    instance = task.build(config.task_config, config.seed)
+    if config.seed != config.demo_seed:
+        kr_body = _transfer_rigid_points(kr_body, surface, instance.scene.rigid.surface_points)
+        summary["transfer"] = "template (normalised rigid bbox, ordered deformable skeleton)"
+    rigid_pairs = kr_body[corr.rigid_indices]
+    deform_particles = instance.deformable_skeleton[corr.deformable_indices]
+
+    # --- plan -----------------------------------------------------------------------------
+    say("plan", 0.1)
+    from .planning import build_annotated_keypoints, deformable_regions_from_particles, make_planner
+
+    q0 = instance.scene.cloth.vertices
+    kr_now = np.asarray(geometry.transform_points(jnp.asarray(instance.rigid_initial_pose), jnp.asarray(kr_body)))
+    keypoints = build_annotated_keypoints(
+        kr_now,
+        q0[instance.deformable_skeleton],
+        sparse_pairs_local=list(zip(corr.rigid_indices.tolist(), corr.deformable_indices.tolist())),
+        deformable_region_rows=deformable_regions_from_particles(instance.deformable_skeleton, instance.regions, q0),
+        rigid_grasp_point=np.asarray(instance.rigid_initial_pose[:3]),
+    )
+    planner = make_planner({"planner": config.planner, "task": config.task, "stage_data": instance.stages or None})
+    plan = planner.plan(f"task {config.task}", keypoints, ())
+    summary["planner"] = plan.planner_name
+    summary["stages"] = [s.name for s in plan.stages]
+
+    # --- execute the stages ---------------------------------------------------------------
+    state = None
+    scene = instance.scene
+    pose = np.asarray(instance.rigid_initial_pose, np.float32)
+    executed_q, executed_poses, loss_history = [], [], []
+    held_targets = None
+    opt = config.optim
+    iterations = 0
+    initial_loss = final_terms = None
+    for stage in plan.stages:
+        summary.setdefault("executed_stages", []).append(stage.name)
+        if stage.__class__.__name__ == "AuxiliaryStage":
+            if stage.object == "deformable" and stage.operation in ("grasp_lift", "lift"):
+                row = int(stage.keypoint_id) - keypoints.num_rigid
+                particle = int(instance.deformable_skeleton[row])
+                grasp = _grasp_particles(instance, particle, config.grasp_count)
+                scene = dataclasses.replace(instance.scene, grasp_indices=grasp)
+                instance = dataclasses.replace(instance, scene=scene)
+                height = float(stage.params.get("height_m", instance.extras["config"]["lift_height"]))
+                lift = task.lift_targets(instance, config.lift_frames, height)
+                rollout = backend.make_rollout(scene, 1, config.lift_frames)
+                state = state or rollout.initial_state()
+                poses = np.broadcast_to(pose, (config.lift_frames + 1, 7))[None]
+                state, traj = rollout(state, jnp.asarray(poses), jnp.asarray(lift[None]))
+                check_health(np.asarray(traj), scene)
+                executed_q.append(np.asarray(traj[0]))
+                executed_poses.append(poses[0])
+                held_targets = lift[-1]
+            # rigid grasps: robot B holds the rigid body from the start (kinematic grasp)
+            continue
+        # interaction stage: closed-loop gradient optimisation
+        if held_targets is None:
+            held_targets = np.zeros((scene.grasp_indices.shape[0], 4), np.float32)
+        table_points = kr_body
+        remaining = config.horizon_frames
+        warm = None
+        replan = 0
+        while remaining > 0:
+            horizon = remaining
+            rollout = backend.make_rollout(scene, opt.restarts, horizon)
+            if state is None:
+                state = SimState(
+                    *(x[:1] for x in (rollout.initial_state().particle_q, rollout.initial_state().particle_qd))
+                )
+            batch_state = SimState(
+                jnp.repeat(state.particle_q, opt.restarts, 0), jnp.repeat(state.particle_qd, opt.restarts, 0)
+            )
+            targets = np.broadcast_to(held_targets, (opt.restarts, horizon + 1) + held_targets.shape)
+            problem = KeypointProblem(
+                rigid_body_points=rigid_pairs.astype(np.float32),
+                deformable_particles=deform_particles.astype(np.int32),
+                deformable_offsets=np.zeros_like(rigid_pairs, np.float32),
+                plane_order=corr.plane_order.astype(np.int32),
+                table_points=table_points.astype(np.float32),
+            )
+            if warm is None:
+                # Initialisation: the pose that best aligns the rigid C_sparse keypoints with the
+                # deformable ones now (Kabsch, ignoring dynamics), reached along a geodesic; the
+                # gradient through the rollout then refines it with the cloth's response.
+                goal = geometry.fit_rigid_transform(
+                    jnp.asarray(rigid_pairs), state.particle_q[0][jnp.asarray(deform_particles)]
+                )
+                fractions = jnp.arange(1, opt.num_waypoints + 1) / opt.num_waypoints
+                reference = np.asarray(
+                    geometry.pose_interpolate(jnp.asarray(pose)[None], goal[None], fractions), np.float32
+                )
+            else:
+                reference = warm
+            say(f"optimise (replan {replan})", 0.2 + 0.7 * (1 - remaining / config.horizon_frames))
+            result = optimize_stage(
+                rollout,
+                batch_state,
+                pose,
+                reference,
+                targets,
+                problem,
+                opt,
+                step_fn=make_stage_step(rollout, opt),
+            )
+            iterations += opt.steps
+            loss_history.append(result.loss_history)
+            if initial_loss is None:
+                initial_loss = float(result.loss_history[0][0])
+            final_terms = result.terms
+            chunk = min(config.chunk_frames, horizon)
+            exec_rollout = backend.make_rollout(scene, 1, chunk)
+            poses = result.poses[: chunk + 1][None]
+            exec_targets = np.broadcast_to(held_targets, (1, chunk + 1) + held_targets.shape)
+            state, traj = exec_rollout(state, jnp.asarray(poses), jnp.asarray(exec_targets))
+            check_health(np.asarray(traj), scene)
+            executed_q.append(np.asarray(traj[0]))
+            executed_poses.append(poses[0])
+            pose = np.asarray(result.poses[chunk], np.float32)
+            remaining -= chunk
+            # warm start: the not yet reached waypoints, re-spread over the shorter horizon
+            warm = np.asarray(result.waypoints, np.float32)
+            replan += 1
+
+    executed = np.concatenate([executed_q[0]] + [q[1:] for q in executed_q[1:]]) if executed_q else q0[None]
+    executed_p = np.concatenate([executed_poses[0]] + [p[1:] for p in executed_poses[1:]])
+    final_q = executed[-1]
+    report = task.success(instance, final_q, pose)
+    rk = geometry.transform_points(jnp.asarray(pose), jnp.asarray(rigid_pairs))
+    dk = jnp.asarray(final_q[deform_particles])
+    c_pos = float(costs.position_cost(rk, dk))
+    c_ori = float(costs.orientation_angle(rk[corr.plane_order], dk[corr.plane_order]))
+    final_loss = float(result.terms["loss"]) if loss_history else None
+    summary.update(
+        success=bool(report.success),
+        success_reason=report.reason,
+        success_metrics=report.metrics,
+        final_c_pos_m=c_pos,
+        final_c_ori_deg=float(np.degrees(c_ori)),
+        iterations=iterations,
+        replans=len(loss_history),
+        initial_loss=initial_loss,
+        final_loss=final_loss,
+        optimizer_terms=final_terms,
+        num_pairs=corr.num_pairs,
+        tau_m=corr.tau,
+        wall_time_s=time.perf_counter() - t_start,
+    )
+    if not report.success and failure is None:
+        summary["failure_module"] = "optimization"
+    say("done", 1.0)
+    return EpisodeRecord(
+        summary=summary,
+        executed_trajectory=executed,
+        executed_poses=executed_p,
+        loss_history=loss_history,
+        rigid_keypoints_body=kr_body,
+        deformable_skeleton=instance.deformable_skeleton,
+        correspondences=corr,
+        demo_trajectory=demo.particle_trajectory,
+        demo_poses=demo.rigid_poses,
+        instance=instance,
+    )
