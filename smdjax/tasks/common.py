@@ -22,6 +22,9 @@ from ..scenes import data_path
 from ..scenes.cloth import ClothMesh
 from ..scenes.primitives import quat_mul, quat_rotate_np, transform_points_np
 
+# Trimmed rigid fit of a deformable's frame: share of worst-fitting points dropped, refits.
+FIT_TRIM = 0.3
+FIT_ITERATIONS = 2
 # Triangles whose xy-projection is smaller than this [m^2] are skipped by the layer test.
 _MIN_PROJECTED_AREA = 1e-10
 
@@ -152,24 +155,36 @@ def grasp_schedule(rest: np.ndarray, keyframes: list) -> np.ndarray:
     return np.asarray(rows, np.float32)
 
 
-def fit_frame(rest_local: np.ndarray, current: np.ndarray) -> np.ndarray:
+def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cb - r @ ca
+
+
+def fit_frame(
+    rest_local: np.ndarray, current: np.ndarray, trim: float = FIT_TRIM, iterations: int = FIT_ITERATIONS
+) -> np.ndarray:
     """Pose ``(7,)`` that best maps ``rest_local (N, 3)`` (canonical frame) onto ``current (N, 3)``.
 
-    Least-squares rigid fit (Kabsch). For a flat object the canonical frame's z is the up normal.
+    Trimmed least-squares rigid fit (Kabsch): after each fit the ``trim`` share of points with the
+    largest residuals (cloth lifted or folded by the robots) is dropped and the fit repeated, so the
+    frame follows the part of the object that still lies as it rests.
     """
     a = np.asarray(rest_local, np.float64)
     b = np.asarray(current, np.float64)
-    ca, cb = a.mean(0), b.mean(0)
-    h = (a - ca).T @ (b - cb)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return pose(cb - r @ ca, matrix_to_quat_np(r))
+    keep = np.arange(a.shape[0])
+    r, t = _kabsch(a, b)
+    for _ in range(iterations):
+        resid = np.linalg.norm(a @ r.T + t - b, axis=1)
+        n_keep = max(3, int(round((1.0 - trim) * a.shape[0])))
+        keep = np.argsort(resid, kind="stable")[:n_keep]
+        r, t = _kabsch(a[keep], b[keep])
+    return pose(t, matrix_to_quat_np(r))
 
 
-def layer_heights(
-    points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def layer_heights(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Heights of a triangle layer straight above and below each point (vertical rays).
 
     Args:
