@@ -61,6 +61,9 @@ class OptimConfig:
     table_clearance: float = 0.015  # [m] lowest allowed keypoint height
     seed: int = 0
     max_nonfinite: int = 5
+    # Ablation switch: False stops the gradient through the simulated deformable keypoints, so only
+    # the rigid path k_r = phi_r(P_ee) is differentiated (the rollout still runs).
+    through_simulation: bool = True
 
 
 @jax.tree_util.register_dataclass
@@ -118,7 +121,8 @@ def stage_loss(
     _, trajectory = rollout(state, poses, grasp_targets)
     final_pose = poses[:, -1]
     rigid_kp = geometry.transform_points(final_pose, jnp.asarray(problem.rigid_body_points))
-    deform_kp = trajectory[:, -1][:, problem.deformable_particles] + problem.deformable_offsets
+    final_q = trajectory[:, -1] if config.through_simulation else jax.lax.stop_gradient(trajectory[:, -1])
+    deform_kp = final_q[:, problem.deformable_particles] + problem.deformable_offsets
 
     def per_world(rk, dk):
         return costs.keypoint_cost(rk, dk, jnp.asarray(problem.plane_order), config.w_pos, config.w_ori)

@@ -143,6 +143,7 @@ class _WarpRollout:
             with self.tape:
                 self._forward_launches()
             if capture:
+                self._backward_launches()  # one eager pass so the tape knows every gradient array
                 with wp.ScopedCapture(device=device) as cap:
                     self._forward_launches()
                 self.forward_graph = cap.graph
@@ -235,8 +236,20 @@ class _WarpRollout:
                 self._substep(frame * substeps + i, frame, i / substeps)
             self._copy_frame(frame + 1)
 
-    def _backward_launches(self):
+    def _zero_gradients(self):
+        # Explicit zeroing: a graph captured before the first backward pass would otherwise miss
+        # arrays the tape only learns about during backward, and gradients would accumulate.
+        for state in self.states:
+            for name in ("particle_q", "particle_qd", "particle_f"):
+                arr = getattr(state, name)
+                if arr is not None and arr.grad is not None:
+                    arr.grad.zero_()
+        for arr in (self.poses, self.targets, self.trajectory):
+            arr.grad.zero_()
         self.tape.zero()
+
+    def _backward_launches(self):
+        self._zero_gradients()
         wp.copy(self.trajectory.grad, self.trajectory_seed)
         wp.copy(self.states[-1].particle_qd.grad, self.final_qd_seed)
         self.tape.backward()

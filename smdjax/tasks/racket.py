@@ -55,7 +55,7 @@ DEFAULT_CONFIG = {
         "bend_stiffness": 0.01,
         "contact_stiffness": 200.0,
         "contact_damping": 1.0,
-        "friction": 0.2,
+        "friction": 0.05,  # slippery bag lining; higher friction makes the loss landscape rough
     },
     "success": {
         "inside_fraction": 0.95,  # share of racket surface samples inside the bag
