@@ -21,7 +21,7 @@ DEFAULT_RANGES = {
     "handle_length": [0.12, 0.18],  # [m]
     "handle_rise": [0.01, 0.04],  # [m]
 }
-PLATE_THICKNESS = 0.004  # [m] floor and walls
+PLATE_THICKNESS = 0.003  # [m] floor and walls
 HANDLE_RADIUS = 0.008  # [m]
 # Pile packing: lattice spacing as a multiple of the particle diameter (no initial overlap).
 PILE_SPACING = 1.05

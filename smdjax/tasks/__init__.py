@@ -11,6 +11,7 @@ _TASK_MODULES = {
     "racket": "smdjax.tasks.racket",
     "hanger": "smdjax.tasks.hanger",
     "book": "smdjax.tasks.book",
+    "peanuts": "smdjax.tasks.peanuts",
 }
 _REGISTRY: dict[str, Task] = {}
 

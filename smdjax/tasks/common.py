@@ -20,7 +20,7 @@ import numpy as np
 
 from ..scenes import data_path
 from ..scenes.cloth import ClothMesh
-from ..scenes.primitives import quat_mul, quat_rotate_np, transform_points_np
+from ..scenes.primitives import quat_mul, quat_rotate_np, sample_uniform, transform_points_np
 
 # Trimmed rigid fit of a deformable's frame: share of worst-fitting points dropped, refits.
 FIT_TRIM = 0.3
@@ -46,6 +46,11 @@ def load_stages(task: str) -> list:
     if not path.is_file():
         return []
     return list(json.loads(path.read_text()).get("stages", []))
+
+
+def sample_ranges(rng: np.random.Generator, ranges: dict, keys) -> dict:
+    """Draw each of ``keys`` uniformly from ``ranges[key] = [low, high]`` (or a fixed number)."""
+    return sample_uniform(rng, ranges, keys)
 
 
 def yaw_quat(yaw: float) -> np.ndarray:

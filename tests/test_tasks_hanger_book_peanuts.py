@@ -1,0 +1,149 @@
+"""Hanger, book and peanuts tasks: build, randomisation, stepping, success checks, demonstrations."""
+
+import numpy as np
+import pytest
+from smdjax.scenes.primitives import transform_points_np
+
+from smdjax.tasks import common, get_task, registered_tasks
+
+TASKS = ("hanger", "book", "peanuts")
+# A coarse cloth keeps the CPU tests quick.
+SMALL = {"cell_size": 0.06}
+STEP_FRAMES = 4
+LIFT = 0.06  # [m] synthetic lift of the upper layer in the check tests
+
+
+def test_registered():
+    assert set(TASKS) <= set(registered_tasks())
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_build_reproducible_and_randomised(name):
+    task = get_task(name)
+    a, b, c = task.build(SMALL, 0), task.build(SMALL, 0), task.build(SMALL, 1)
+    np.testing.assert_array_equal(a.scene.cloth.vertices, b.scene.cloth.vertices)
+    np.testing.assert_array_equal(a.rigid_initial_pose, b.rigid_initial_pose)
+    assert a.params == b.params and a.params != c.params
+    assert not np.allclose(a.rigid_initial_pose, c.rigid_initial_pose)
+    assert a.scene.grasp_indices.size > 0 and a.deformable_skeleton.size > 0
+    assert a.stages and a.stages[0]["type"] in ("auxiliary", "interaction")
+    assert "grasp" in a.extras["rigid_regions"]
+    poses, targets = task.demo_trajectory(a)
+    assert poses.shape[1:] == (7,) and targets.shape[1:] == (a.scene.grasp_indices.size, 4)
+    assert np.all(np.isfinite(poses)) and np.allclose(np.linalg.norm(poses[:, 3:], axis=1), 1.0, atol=1e-5)
+    # The frame of the untouched deformable is its placement.
+    frame = task.deformable_frame(a.scene.cloth.vertices, a)
+    assert np.all(np.isfinite(frame))
+    assert task.default_config()["seed"] == 0
+
+
+PEANUTS_BACKEND = pytest.mark.xfail(
+    reason="loose particles switch on Newton's particle-particle contact, whose default stiffness and "
+    "damping (ke=1e3, kd=1e2) explode at these masses until the backend sets them from the scene",
+    strict=False,
+)
+
+
+@pytest.mark.parametrize("name", ["hanger", "book", pytest.param("peanuts", marks=PEANUTS_BACKEND)])
+def test_steps_without_blowing_up(name):
+    from smdjax.sim import get_backend
+    from smdjax.sim.newton import check_health
+
+    task = get_task(name)
+    inst = task.build(SMALL, 0)
+    poses, targets = task.demo_trajectory(inst)
+    rollout = get_backend("newton").make_rollout(inst.scene, 1, STEP_FRAMES)
+    import jax.numpy as jnp
+
+    _, traj = rollout(rollout.initial_state(), jnp.asarray(poses[None, : STEP_FRAMES + 1]),
+                      jnp.asarray(targets[None, : STEP_FRAMES + 1]))  # fmt: skip
+    traj = np.asarray(traj)
+    assert traj.shape == (1, STEP_FRAMES + 1, inst.scene.num_particles, 3)
+    check_health(traj, inst.scene)
+
+
+def _lift_upper(task_name, inst, q):
+    """Particles with the upper layer raised by LIFT (the state the demonstrations end in)."""
+    upper = {"hanger": "front", "book": "front", "peanuts": "top"}[task_name]
+    lower = {"hanger": "back", "book": "back", "peanuts": "bottom"}[task_name]
+    free = np.setdiff1d(inst.regions[upper], inst.regions[lower])
+    up = common.quat_rotate_np(np.asarray(task_frame(inst)[3:], np.float64), np.array([0.0, 0.0, 1.0]))
+    q = q.copy()
+    q[free] += LIFT * up
+    return q
+
+
+def task_frame(inst):
+    return get_task(inst.name).deformable_frame(inst.scene.cloth.vertices, inst)
+
+
+@pytest.mark.parametrize("name", ["hanger", "book"])
+def test_success_check_rigid_tasks(name):
+    task = get_task(name)
+    inst = task.build(SMALL, 0)
+    rest = np.asarray(inst.scene.cloth.vertices, np.float64)
+    final = task.demo_final_pose(inst)
+    good = task.success(inst, _lift_upper(name, inst, rest), final)
+    assert good.success, good.reason
+    # Known-bad states: the rigid where it starts; lying on top of the flat cloth; half inserted;
+    # inserted but turned 90 degrees.
+    assert not task.success(inst, rest, inst.rigid_initial_pose).success
+    on_top = final.copy()
+    on_top[:3] += common.quat_rotate_np(np.asarray(task_frame(inst)[3:], np.float64), [0, 0, 0.02])
+    report = task.success(inst, rest, on_top)
+    assert not report.success and "inside" in report.reason
+    half = final.copy()
+    axis = common.quat_rotate_np(np.asarray(task_frame(inst)[3:], np.float64), [1.0, 0.0, 0.0])
+    extent = np.ptp(inst.scene.rigid.surface_points[:, 0])
+    half[:3] += (0.5 * extent + 0.06) * axis
+    assert not task.success(inst, _lift_upper(name, inst, rest), half).success
+    turned = final.copy()
+    turned[3:] = common.quat_mul(common.yaw_quat(np.pi / 2), final[3:])
+    assert not task.success(inst, _lift_upper(name, inst, rest), turned).success
+
+
+def test_success_check_peanuts():
+    task = get_task("peanuts")
+    inst = task.build(SMALL, 0)
+    n = inst.scene.cloth.num_particles
+    rest = np.asarray(inst.scene.cloth.vertices, np.float64)
+    pile = np.asarray(inst.scene.loose_particles, np.float64)
+    start = np.concatenate([rest, pile])
+    assert not task.success(inst, start, inst.rigid_initial_pose).success  # peanuts still in the pile
+    # All peanuts inside: place them on the bottom layer, under the lifted top layer.
+    size = inst.extras["bag_size"]
+    k = pile.shape[0]
+    local = np.stack([np.linspace(0.3, 0.7, k) * size["length"], np.zeros(k), np.full(k, 0.02)], 1)
+    frame = np.asarray(task_frame(inst), np.float64)
+    inside = transform_points_np(frame, local)
+    lifted = _lift_upper("peanuts", inst, rest)
+    report = task.success(inst, np.concatenate([lifted, inside]), inst.rigid_initial_pose)
+    assert report.success, report.reason
+    one_out = inside.copy()
+    one_out[0] = pile[0]
+    report = task.success(inst, np.concatenate([lifted, one_out]), inst.rigid_initial_pose)
+    assert not report.success and report.metrics["inside_count"] == k - 1
+    assert n + k == inst.scene.num_particles
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["hanger", "book"])
+def test_demonstration_succeeds(name):
+    from smdjax.sim import get_backend
+
+    task = get_task(name)
+    inst = task.build(None, 0)
+    demo = task.demonstrate(inst, get_backend("newton"))
+    assert demo.success.success, demo.success.reason
+    assert demo.final_relative_pose.shape == (7,)
+    assert demo.particle_trajectory.shape[0] == demo.rigid_poses.shape[0]
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="peanut scooping is not reliable yet (see docs/tasks.md)", strict=False)
+def test_peanuts_demonstration_succeeds():
+    from smdjax.sim import get_backend
+
+    task = get_task("peanuts")
+    demo = task.demonstrate(task.build(None, 0), get_backend("newton"))
+    assert demo.success.success, demo.success.reason
