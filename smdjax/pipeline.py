@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import costs, geometry, sparse
-from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage
+from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage, stage_loss
 from .sim import get_backend
 from .sim.base import SimState
 from .sim.newton import check_health
@@ -213,6 +213,21 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                 reference = np.asarray(
                     geometry.pose_interpolate(jnp.asarray(pose)[None], goal[None], fractions), np.float32
                 )
+                # reference point for the report: the loss of not moving at all
+                stay = jnp.broadcast_to(jnp.asarray(pose), (opt.num_waypoints, 7))
+                _, stay_terms = stage_loss(
+                    jnp.zeros((opt.restarts, opt.num_waypoints, 6)),
+                    stay,
+                    jnp.asarray(pose),
+                    batch_state,
+                    jnp.asarray(targets, jnp.float32),
+                    problem,
+                    rollout,
+                    opt,
+                )
+                summary["keypoint_cost_no_motion"] = float(
+                    opt.w_pos * stay_terms["c_pos"][0] + opt.w_ori * stay_terms["c_ori"][0]
+                )
             else:
                 reference = warm
             say(f"optimise (replan {replan})", 0.2 + 0.7 * (1 - remaining / config.horizon_frames))
@@ -230,6 +245,9 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
             loss_history.append(result.loss_history)
             if initial_loss is None:
                 initial_loss = float(result.loss_history[0][0])
+                summary["keypoint_cost_initial_guess"] = float(
+                    opt.w_pos * result.initial_terms["c_pos"] + opt.w_ori * result.initial_terms["c_ori"]
+                )
             final_terms = result.terms
             chunk = min(config.chunk_frames, horizon)
             exec_rollout = backend.make_rollout(scene, 1, chunk)
@@ -262,7 +280,12 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
         final_c_ori_deg=float(np.degrees(c_ori)),
         iterations=iterations,
         replans=len(loss_history),
-        initial_loss=initial_loss,
+        loss_initial_guess=initial_loss,
+        keypoint_cost_final=opt.w_pos * c_pos + opt.w_ori * c_ori,
+        keypoint_cost_reduction_vs_no_motion=summary.get("keypoint_cost_no_motion", np.nan)
+        / max(opt.w_pos * c_pos + opt.w_ori * c_ori, 1e-12),
+        keypoint_cost_reduction_vs_initial_guess=summary.get("keypoint_cost_initial_guess", np.nan)
+        / max(opt.w_pos * c_pos + opt.w_ori * c_ori, 1e-12),
         final_loss=final_loss,
         optimizer_terms=final_terms,
         num_pairs=corr.num_pairs,

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from smdjax.scenes.cloth import make_pocket
+
 from smdjax.sim.base import ClothSpec, RigidSpec, SceneSpec
 
 
@@ -20,7 +20,11 @@ def tiny_scene(grasp: bool = True, contact_stiffness: float = 200.0, lift: float
     )
     grasp_idx = mesh.regions["opening_top"][1:2] if grasp else np.zeros(0, np.int32)
     return SceneSpec(
-        cloth=cloth, rigid=rigid, grasp_indices=grasp_idx, substeps=16, contact_stiffness=contact_stiffness,
+        cloth=cloth,
+        rigid=rigid,
+        grasp_indices=grasp_idx,
+        substeps=16,
+        contact_stiffness=contact_stiffness,
         contact_damping=1.0,
     )
 

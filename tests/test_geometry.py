@@ -88,7 +88,9 @@ def test_pose_algebra():
 
 def test_fit_rigid_transform_recovers_pose():
     rng = np.random.default_rng(SEED)
-    pose = geometry.pose_from(jnp.array([0.3, -0.2, 0.1]), geometry.quat_from_axis_angle(jnp.array([0.0, 0.6, 0.8]), 1.1))
+    pose = geometry.pose_from(
+        jnp.array([0.3, -0.2, 0.1]), geometry.quat_from_axis_angle(jnp.array([0.0, 0.6, 0.8]), 1.1)
+    )
     body = jnp.asarray(rng.normal(size=(6, 3)))
     fit = geometry.fit_rigid_transform(body, geometry.transform_points(pose, body))
     np.testing.assert_allclose(

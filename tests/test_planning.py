@@ -371,9 +371,7 @@ def test_offline_racket_plan_matches_the_paper(keypoints):
 
 
 def test_offline_hanger_swaps_robots_and_splits_c_sparse(keypoints):
-    stages = {
-        s.name: s for s in make_planner({"task": "hanger"}, environ=NO_NETWORK_ENV).plan("", keypoints).stages
-    }
+    stages = {s.name: s for s in make_planner({"task": "hanger"}, environ=NO_NETWORK_ENV).plan("", keypoints).stages}
     right, left = stages["insert_right_arm"], stages["insert_left_arm"]
     assert (right.robot, left.robot) == ("A", "B")
     right_side = set(keypoints.deformable_regions["right_side"])
@@ -385,9 +383,7 @@ def test_offline_hanger_swaps_robots_and_splits_c_sparse(keypoints):
 
 
 def test_offline_planner_names_a_missing_region(keypoints):
-    bare = AnnotatedKeypoints(
-        keypoints.rigid_points, keypoints.deformable_points, sparse_pairs=keypoints.sparse_pairs
-    )
+    bare = AnnotatedKeypoints(keypoints.rigid_points, keypoints.deformable_points, sparse_pairs=keypoints.sparse_pairs)
     with pytest.raises(StageResolutionError, match="region 'opening_top'"):
         OfflinePlanner.for_task("racket").plan("", bare)
 
@@ -546,9 +542,7 @@ DEFORMABLE_RGB = (0xD6, 0x20, 0x20)
 def test_annotated_image_has_the_requested_size_and_colors(keypoints, tmp_path):
     rng = np.random.default_rng(SEED)
     background = [rng.normal(scale=0.1, size=(500, 3))]
-    png = annotate.render_annotated_keypoints(
-        keypoints, background, image_size_px=IMAGE_SIZE_PX, title="racket"
-    )
+    png = annotate.render_annotated_keypoints(keypoints, background, image_size_px=IMAGE_SIZE_PX, title="racket")
     assert _png_size(png) == IMAGE_SIZE_PX
     assert _has_color(png, RIGID_RGB) and _has_color(png, DEFORMABLE_RGB)
     assert png == annotate.render_annotated_keypoints(
@@ -560,10 +554,7 @@ def test_annotated_image_has_the_requested_size_and_colors(keypoints, tmp_path):
 
 def test_demonstration_tiles(tmp_path):
     rng = np.random.default_rng(SEED)
-    frames = [
-        [rng.normal(scale=0.05, size=(200, 3)) + [0.02 * k, 0, 0], rng.normal(size=(300, 3))]
-        for k in range(5)
-    ]
+    frames = [[rng.normal(scale=0.05, size=(200, 3)) + [0.02 * k, 0, 0], rng.normal(size=(300, 3))] for k in range(5)]
     png = annotate.tile_demonstration_frames(frames, tile_size_px=TILE_SIZE_PX, columns=3)
     assert _png_size(png) == (3 * TILE_SIZE_PX[0], 2 * TILE_SIZE_PX[1])
     default_grid = annotate.tile_demonstration_frames(frames[:4], tile_size_px=TILE_SIZE_PX)

@@ -84,9 +84,7 @@ class CannedServer:
                         "json": json.loads(self.rfile.read(length)),
                     }
                 )
-                canned = (
-                    owner.responses.pop(0) if owner.responses else Canned(500, {"error": "no canned reply"})
-                )
+                canned = owner.responses.pop(0) if owner.responses else Canned(500, {"error": "no canned reply"})
                 if canned.delay_s and owner.stop.wait(canned.delay_s):
                     return
                 payload = canned.body if isinstance(canned.body, (bytes, str)) else json.dumps(canned.body)
@@ -102,9 +100,7 @@ class CannedServer:
 
         self.server = http.server.ThreadingHTTPServer((LOOPBACK, 0), Handler)
         self.server.daemon_threads = True
-        self.thread = threading.Thread(
-            target=self.server.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True
-        )
+        self.thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)
         self.thread.start()
 
     @property

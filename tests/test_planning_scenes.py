@@ -80,9 +80,7 @@ def scene_keypoints(task: str):
         required["rigid"],
     )
     skeleton = np.asarray(mesh.skeleton)
-    particles, deformable_rows = add_region_anchors(
-        skeleton, mesh.regions, mesh.vertices, required["deformable"]
-    )
+    particles, deformable_rows = add_region_anchors(skeleton, mesh.regions, mesh.vertices, required["deformable"])
     sparse_rows = np.arange(0, skeleton.shape[0], SPARSE_STRIDE)
     keypoints = build_annotated_keypoints(
         rigid_points=surface_points[rigid_surface_rows],

@@ -145,7 +145,7 @@ class OptimResult:
       poses: ``(F + 1, 7)`` per-frame poses of the best restart.
       waypoints: ``(K, 7)`` its waypoints; deltas: ``(K, 6)`` the best offsets.
       best_world: 0 (the unperturbed world); loss_history: ``(steps, B)`` per-world losses.
-      terms: final per-world loss terms (c_pos [m], c_ori [rad], ...) of the best restart.
+      terms: loss terms (c_pos [m], c_ori [rad], ...) of the best iterate; initial_terms: of the first.
       wall_time: [s].
     """
 
@@ -155,6 +155,7 @@ class OptimResult:
     best_world: int
     loss_history: np.ndarray
     terms: dict
+    initial_terms: dict
     wall_time: float
 
 
@@ -230,6 +231,7 @@ def optimize_stage(
         jax.tree_util.tree_map(jnp.asarray, problem),
     )
     history = []
+    initial_terms = None
     best_delta, best_loss, best_terms = np.asarray(delta), np.inf, None
     for i in range(config.steps):
         new_delta, opt_state, _, terms = step(delta, opt_state, noise, *args)
@@ -240,6 +242,8 @@ def optimize_stage(
             best_delta, best_loss = np.asarray(delta), float(per_world[0])
             best_terms = {key: float(np.asarray(v)[0]) for key, v in terms.items()}
         history.append(per_world)
+        if initial_terms is None:
+            initial_terms = {key: float(np.asarray(v)[0]) for key, v in terms.items()}
         if progress is not None:
             progress(i, float(per_world[0]))
         delta = new_delta
@@ -254,5 +258,6 @@ def optimize_stage(
         best_world=0,
         loss_history=np.asarray(history),
         terms=best_terms,
+        initial_terms=initial_terms,
         wall_time=time.perf_counter() - t0,
     )
