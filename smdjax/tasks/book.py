@@ -13,9 +13,10 @@ lifted before the book passes under it (see :mod:`smdjax.tasks.hanger`).
 
 Success (paper appendix: "placed inside the bag with correct spatial alignment"), a pure function
 of the final particles and book pose, in the backpack frame fitted to the back panel: a share of
-at least ``success.inside_fraction`` of the book's surface samples, projected onto its mid-plane,
-lies inside the backpack's outline (``0 <= x <= height``, ``|y| <= width/2``, with
-``success.tolerance``), under the front panel and over the back panel; the book's long axis is
+at least ``success.inside_fraction`` of the book's surface samples lies inside the backpack's
+outline (``0 <= x <= height``, ``|y| <= width/2``, with ``success.tolerance``) and, projected onto
+the book's mid-plane and inset by :data:`EDGE_INSET` from its edges, under the front panel and
+over the back panel; the book's long axis is
 within ``success.max_axis_angle_deg`` of the backpack's bottom-to-opening axis and its cover within
 ``success.max_face_angle_deg`` of the panels.
 """
@@ -34,6 +35,8 @@ from .base import Demonstration, SuccessReport, TaskInstance
 # The backpack frame is fitted to back-panel vertices with template u above this (away from the
 # bottom gusset, which lifts with the front panel).
 FRAME_ANCHOR_U = 0.3
+# The layer test ignores the outer EDGE_INSET [m] of the book (see BookTask.success).
+EDGE_INSET = 0.02
 
 DEFAULT_CONFIG = {
     "seed": 0,
@@ -237,17 +240,24 @@ class BookTask:
         q = np.asarray(particle_q, np.float64)[: instance.scene.cloth.num_particles]
         inv = common.inverse(self.deformable_frame(q, instance).astype(np.float64))
         local_q = transform_points_np(inv, q)
-        # The layer test is made on the book's mid-plane (surface samples flattened to body z = 0):
-        # a 4 cm cloth mesh cannot resolve the book's edges, but it does say what lies over and under.
-        mid = instance.scene.rigid.surface_points * np.array([1.0, 1.0, 0.0])
-        pts = transform_points_np(inv, transform_points_np(np.asarray(rigid_pose, np.float64), mid))
+        # The layer test is made on the book's mid-plane (surface samples flattened to body z = 0)
+        # and inset from its edges by EDGE_INSET: a 4 cm cloth mesh cannot resolve the book's edges
+        # (a steep gusset beside an edge projects over it), but it does say what lies over and under.
+        kp = instance.extras["book_params"]
+        body = instance.scene.rigid.surface_points
+        half = np.array([0.5 * kp.height, 0.5 * kp.width])
+        inset = np.clip(body[:, :2], -half + EDGE_INSET, half - EDGE_INSET)
+        mid = np.concatenate([inset, np.zeros((body.shape[0], 1))], axis=1)
+        pose = np.asarray(rigid_pose, np.float64)
+        pts = transform_points_np(inv, transform_points_np(pose, mid))
+        outline_pts = transform_points_np(inv, transform_points_np(pose, body))
         faces = instance.scene.cloth.faces
         member = np.zeros((2, q.shape[0]), bool)
         member[0, instance.regions["front"]] = True
         member[1, instance.regions["back"]] = True
         front_faces = faces[np.all(member[0][faces], axis=1)]
         back_faces = faces[np.all(member[1][faces], axis=1)]
-        x, y = pts[:, 0], pts[:, 1]
+        x, y = outline_pts[:, 0], outline_pts[:, 1]
         in_outline = (x >= -tol) & (x <= bp.height + tol) & (np.abs(y) <= 0.5 * bp.width + tol)
         inside = in_outline & common.between_layers(pts, local_q, front_faces, back_faces, tol)
         fraction = float(inside.mean())
