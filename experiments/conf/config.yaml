@@ -1,6 +1,7 @@
 # Main job: python experiments/optimize.py task=racket [dotted overrides, e.g. optim.steps=30]
 defaults:
   - _self_
+  - override hydra/job_logging: stdout
 
 task: racket
 seed: 0          # execution instance (task.seed)
