@@ -134,9 +134,7 @@ def make_shirt(p: ShirtParams, spacing: float = 0.03, layer_gap: float = DEFAULT
     front_only = np.unique(front[node_in & ~seam_node])
     back_all = np.unique(back[node_in])
     x, y = verts[:, 0], verts[:, 1]
-    collar_zone = np.flatnonzero(
-        (x > p.length - COLLAR_DEPTH - 1e-9) & (np.abs(y) < 0.5 * p.neck_width + 1e-9)
-    )
+    collar_zone = np.flatnonzero((x > p.length - COLLAR_DEPTH - 1e-9) & (np.abs(y) < 0.5 * p.neck_width + 1e-9))
     collar_front = np.intersect1d(collar_zone, front_only)
 
     def order_from(idx, centre):

@@ -71,9 +71,7 @@ def _up_to_z(vertices: np.ndarray, up_axis: str) -> np.ndarray:
     return np.stack([vertices[:, 0], -vertices[:, 2], vertices[:, 1]], axis=1)
 
 
-def validate_mesh(
-    vertices: np.ndarray, faces: np.ndarray, name: str = "mesh", units: str = "m"
-) -> TriangleMesh:
+def validate_mesh(vertices: np.ndarray, faces: np.ndarray, name: str = "mesh", units: str = "m") -> TriangleMesh:
     """Check raw arrays (already in metres) and return a :class:`TriangleMesh`, or raise :class:`MeshError`.
 
     Rejects: no vertices or faces; non-finite vertices; face indices out of range; zero-area faces
@@ -100,8 +98,7 @@ def validate_mesh(
     faces = faces.astype(np.int64)
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise MeshError(
-            f"{name}: face indices out of range [0, {vertices.shape[0]}): "
-            f"min {faces.min()}, max {faces.max()}"
+            f"{name}: face indices out of range [0, {vertices.shape[0]}): min {faces.min()}, max {faces.max()}"
         )
     mesh = TriangleMesh(vertices, faces.astype(np.int32), name)
     diag = mesh.diagonal

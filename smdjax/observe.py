@@ -151,9 +151,7 @@ class Camera:
     def ray_directions(self) -> np.ndarray:
         """``(H, W, 3)`` unit ray directions in the world frame."""
         v, u = np.meshgrid(np.arange(self.height), np.arange(self.width), indexing="ij")
-        d_cam = np.stack(
-            [(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u, dtype=np.float64)], axis=-1
-        )
+        d_cam = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u, dtype=np.float64)], axis=-1)
         d_world = d_cam @ self.rotation.T
         return d_world / np.linalg.norm(d_world, axis=-1, keepdims=True)
 
@@ -162,9 +160,7 @@ class Camera:
         p_cam = (np.asarray(points, np.float64) - np.asarray(self.position)) @ self.rotation
         z = p_cam[:, 2]
         safe = np.where(np.abs(z) < 1e-12, 1e-12, z)
-        uv = np.stack(
-            [self.fx * p_cam[:, 0] / safe + self.cx, self.fy * p_cam[:, 1] / safe + self.cy], axis=-1
-        )
+        uv = np.stack([self.fx * p_cam[:, 0] / safe + self.cx, self.fy * p_cam[:, 1] / safe + self.cy], axis=-1)
         return uv, z
 
 
@@ -279,9 +275,7 @@ def _ray_cast(camera: Camera, triangles: np.ndarray):
     scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
     # Candidate (triangle, pixel) pairs, processed in chunks of whole triangles.
     csum = np.cumsum(counts[tri_ids])
-    bounds = np.searchsorted(
-        csum, np.arange(_CHUNK_PAIRS, csum[-1] + _CHUNK_PAIRS, _CHUNK_PAIRS), side="right"
-    )
+    bounds = np.searchsorted(csum, np.arange(_CHUNK_PAIRS, csum[-1] + _CHUNK_PAIRS, _CHUNK_PAIRS), side="right")
     starts = np.concatenate([[0], bounds[:-1]])
     cand_t, cand_pix, cand_tri, cand_u, cand_v = [], [], [], [], []
     for a, b in zip(starts, bounds):
@@ -328,9 +322,7 @@ def _validate_meshes(meshes: Sequence[SceneMesh]):
     for k, m in enumerate(meshes):
         v, f = np.asarray(m.vertices), np.asarray(m.faces)
         if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
-            raise ValueError(
-                f"mesh {k} ({m.name!r}): need vertices (V, 3) and faces (F, 3), got {v.shape}, {f.shape}"
-            )
+            raise ValueError(f"mesh {k} ({m.name!r}): need vertices (V, 3) and faces (F, 3), got {v.shape}, {f.shape}")
         if f.size and (f.min() < 0 or f.max() >= v.shape[0]):
             raise ValueError(f"mesh {k} ({m.name!r}): face index out of range [0, {v.shape[0]})")
         if not np.all(np.isfinite(v)):
@@ -508,13 +500,9 @@ def observe(
     _validate_meshes(meshes)
     if mode == "privileged":
         return _privileged(meshes)
-    needs_rng = (
-        dropout > 0 or max_points_per_object is not None or any(c.depth_noise_std > 0 for c in cameras)
-    )
+    needs_rng = dropout > 0 or max_points_per_object is not None or any(c.depth_noise_std > 0 for c in cameras)
     if needs_rng and rng is None:
-        raise ValueError(
-            "observe: noise, dropout or subsampling is configured, pass rng=np.random.default_rng(seed)"
-        )
+        raise ValueError("observe: noise, dropout or subsampling is configured, pass rng=np.random.default_rng(seed)")
     renders, parts = [], []
     for ci, cam in enumerate(cameras):
         r = render(cam, meshes, rng)

@@ -83,9 +83,7 @@ def _brute_force_depth(camera, meshes):
 
 
 def test_plane_depth_at_known_distance():
-    plane = SceneMesh(
-        np.array([[-5, -5, 0], [5, -5, 0], [5, 5, 0], [-5, 5, 0.0]]), np.array([[0, 1, 2], [0, 2, 3]]), 2
-    )
+    plane = SceneMesh(np.array([[-5, -5, 0], [5, -5, 0], [5, 5, 0], [-5, 5, 0.0]]), np.array([[0, 1, 2], [0, 2, 3]]), 2)
     cam = Camera.from_fov("top", (0.1, 0.2, 1.3), (0.1, 0.2, 0.0), up=(0, 1, 0))
     r = render(cam, [plane])
     np.testing.assert_allclose(r.depth, 1.3, atol=DEPTH_ATOL)

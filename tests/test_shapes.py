@@ -108,9 +108,7 @@ def test_rigid_regions_and_pile():
     spec = hanger.make_hanger(p)
     reg = hanger.hanger_regions(p, spec.surface_points)
     assert all(reg[k].size > 0 for k in reg)
-    assert np.all(spec.surface_points[reg["tip_left"], 1] < 0) and np.all(
-        spec.surface_points[reg["tip_right"], 1] > 0
-    )
+    assert np.all(spec.surface_points[reg["tip_left"], 1] < 0) and np.all(spec.surface_points[reg["tip_right"], 1] > 0)
     np.testing.assert_allclose(np.ptp(spec.surface_points[:, 1]), p.width + 2 * p.radius, rtol=0.02)
     b = book.BookParams()
     spec = book.make_book(b)

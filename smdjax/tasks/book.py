@@ -163,6 +163,12 @@ class BookTask:
         )
 
     # ------------------------------------------------------------ trajectories
+    def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
+        """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift straight up by ``height`` [m]
+        (default ``config.lift_height``); used by the pipeline's auxiliary lift stages."""
+        height = instance.extras["config"]["lift_height"] if height is None else height
+        return common.lift_targets(instance, num_frames, height)
+
     def _insert_height(self, instance: TaskInstance) -> float:
         cfg, kp = instance.extras["config"], instance.extras["book_params"]
         return 2.0 * cfg["physics"]["particle_radius"] + 1e-4 + cfg["insert_clearance"] + 0.5 * kp.thickness

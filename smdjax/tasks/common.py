@@ -168,6 +168,16 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return r, cb - r @ ca
 
 
+def lift_targets(instance, num_frames: int, height: float) -> np.ndarray:
+    """Grasp targets ``(num_frames + 1, G, 4)``: lift the instance's grasped particles straight up
+    by ``height`` [m] (world z) from their initial positions, smoothly, held throughout.
+
+    The pipeline's auxiliary "grasp_lift" stages call this through ``Task.lift_targets``.
+    """
+    rest = np.asarray(instance.scene.cloth.vertices, np.float64)[np.asarray(instance.scene.grasp_indices)]
+    return grasp_schedule(rest, [(0, np.zeros(3), 1.0), (int(num_frames), np.array([0.0, 0.0, height]), 1.0)])
+
+
 def fit_frame(
     rest_local: np.ndarray, current: np.ndarray, trim: float = FIT_TRIM, iterations: int = FIT_ITERATIONS
 ) -> np.ndarray:

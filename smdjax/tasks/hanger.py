@@ -116,9 +116,7 @@ class HangerTask:
         left = np.sort(band[y[band] < 0])
         grasp = np.concatenate([right, left]).astype(np.int32)
 
-        rod = transform_points_np(
-            shirt_pose, np.array([[sp.length, 0.0, 0.0]]) + np.asarray(cfg["rod_position"])
-        )[0]
+        rod = transform_points_np(shirt_pose, np.array([[sp.length, 0.0, 0.0]]) + np.asarray(cfg["rod_position"]))[0]
         # Hanging: hook up (body x -> world z), plane facing the shirt (body z -> shirt -x).
         hang = quat_mul(shirt_pose[3:], quat_about([0, 1, 0], -np.pi / 2))
         rigid_initial = common.pose(rod, hang)
@@ -166,6 +164,12 @@ class HangerTask:
         )
 
     # ------------------------------------------------------------ trajectories
+    def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
+        """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift straight up by ``height`` [m]
+        (default ``config.lift_height``); used by the pipeline's auxiliary lift stages."""
+        height = instance.extras["config"]["lift_height"] if height is None else height
+        return common.lift_targets(instance, num_frames, height)
+
     def demo_final_pose(self, instance: TaskInstance) -> np.ndarray:
         """Hanger pose at the end of the scripted insertion (flat, centred, neck under the collar)."""
         cfg, sp = instance.extras["config"], instance.extras["shirt_params"]
@@ -251,9 +255,7 @@ class HangerTask:
         rest = instance.extras["rest_local"]
         return common.fit_frame(rest[back], np.asarray(particle_q, np.float64)[back]).astype(np.float32)
 
-    def success(
-        self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray
-    ) -> SuccessReport:
+    def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
         """Hanger inside the shirt and aligned (see module doc); a pure function of the final state."""
         cfg = instance.extras["config"]["success"]
         sp = instance.extras["shirt_params"]
@@ -276,9 +278,7 @@ class HangerTask:
         half, span = 0.5 * sp.body_width, 0.5 * sp.body_width + sp.sleeve_length
         x, y = pts[:, 0], pts[:, 1]
         sleeve_zone = x >= sp.length - sp.sleeve_width
-        in_outline = (
-            (x >= -tol) & (x <= sp.length + tol) & (np.abs(y) <= np.where(sleeve_zone, span, half) + tol)
-        )
+        in_outline = (x >= -tol) & (x <= sp.length + tol) & (np.abs(y) <= np.where(sleeve_zone, span, half) + tol)
         inside = in_outline & common.between_layers(pts, local_q, front_faces, back_faces, tol)
         fraction = float(inside.mean())
 

@@ -164,6 +164,12 @@ class PeanutsTask:
         )
 
     # ------------------------------------------------------------ trajectories
+    def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
+        """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift straight up by ``height`` [m]
+        (default ``config.lift_height``); used by the pipeline's auxiliary lift stages."""
+        height = instance.extras["config"]["lift_height"] if height is None else height
+        return common.lift_targets(instance, num_frames, height)
+
     def _start_x(self, instance) -> float:
         return float(instance.extras["scoop_start_x"])
 
