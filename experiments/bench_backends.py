@@ -35,10 +35,12 @@ from smdjax.sim.mjx import patch_scene
 
 
 def tool_motion(num_worlds: int, num_frames: int, scene) -> tuple[jax.Array, jax.Array]:
-    """Tool poses ``(B, F+1, 7)`` (press down then slide along y) and grasp targets ``(B, F+1, G, 4)``."""
+    """Tool poses ``(B, F+1, 7)`` (descend onto the cloth, then slide along y), grasp targets ``(B, F+1, G, 4)``."""
     s = np.linspace(0.0, 1.0, num_frames + 1)
-    z0 = float(scene.cloth.vertices[0, 2])
-    z = z0 + 0.03 - 0.035 * np.minimum(2 * s, 1.0)
+    # lowest tool height: touching a cloth resting on the ground, 2 mm of overlap (no crushing)
+    r = float(scene.cloth.particle_radius)
+    z_low = scene.ground_height + 2 * r + float(scene.rigid.capsules[0, 6]) - 0.002
+    z = z_low + 0.03 * (1.0 - np.minimum(2 * s, 1.0))
     y = -0.02 + 0.04 * np.maximum(2 * s - 1, 0.0)
     offset = np.linspace(-0.005, 0.005, num_worlds)[:, None]
     poses = np.zeros((num_worlds, num_frames + 1, 7))
@@ -116,9 +118,7 @@ def bench_one(backend_name: str, scene, batch: int, frames: int, repeats: int, g
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--backends", default="mjx,newton")
     parser.add_argument("--batch", default="1,4,16", help="comma-separated batch sizes")
     parser.add_argument("--resolution", type=int, default=6)

@@ -21,9 +21,10 @@ models were before flex existed:
 * **Grasp**: each grasped particle feels ``w * (k (target - x) - c v)`` through ``qfrc_applied``
   with ``k = scene.grasp_stiffness`` [N/m], ``c = GRASP_DAMPING_RATIO * 2 sqrt(k m)`` and the
   hold weight ``w`` in [0, 1]; targets and weights are linear across a frame's substeps.
-* **Contacts** are MuJoCo soft constraints. By default ``solref = (-k/m, -c/m)`` with
-  ``k = scene.contact_stiffness``, ``c = scene.contact_damping`` and ``m = particle_mass`` (the
-  "direct" form: reference acceleration ``-k/m r - c/m v``), friction ``scene.friction``.
+* **Contacts** are MuJoCo soft constraints with ``solref`` from :func:`contact_solref` (time
+  constant ``sqrt(m/k)`` and damping ratio of the scene's penalty ``k = contact_stiffness``,
+  ``c = contact_damping`` on a particle of mass ``m``, clamped for stability), friction
+  ``scene.friction``.
 
 Reverse mode: every substep runs :func:`smdjax.sim.mjx_solver.step` (fixed solver iteration
 count instead of MJX's ``while_loop``) inside ``jax.checkpoint``; substeps and frames are
@@ -57,8 +58,11 @@ MAX_PARTICLES = 256
 MAX_CONTACT_PAIRS = 4096
 #: Seam tendon stiffness relative to ``cloth.stretch_stiffness``.
 SEAM_STIFFNESS_FACTOR = 5.0
-#: Damping of the grasp spring as a fraction of critical damping ``2 sqrt(k m)``.
-GRASP_DAMPING_RATIO = 0.5
+#: Damping of the grasp spring as a fraction of critical damping ``2 sqrt(k m)`` (as the Newton backend).
+GRASP_DAMPING_RATIO = 1.0
+#: Contact time constant at least this many substeps, and damping ratio at least this (stability).
+CONTACT_MIN_TIMECONST_STEPS = 2.0
+CONTACT_MIN_DAMPRATIO = 1.0
 #: MuJoCo contact impedance ``solimp = (d0, dwidth, width [m])``.
 CONTACT_SOLIMP = (0.9, 0.95, 0.001)
 #: Contact-geom bit masks: cloth particles, loose particles, static/kinematic geoms.
@@ -79,7 +83,7 @@ class MjxOptions:
       solver: ``"newton"`` or ``"cg"`` (MuJoCo constraint solver).
       solver_iterations: fixed solver iteration count (reverse mode needs it fixed).
       ls_iterations: line-search iterations per solver iteration.
-      contact_solref: ``None`` to derive ``(-k/m, -c/m)`` from the scene, else a MuJoCo ``solref``
+      contact_solref: ``None`` to derive it from the scene (:func:`contact_solref`), else a MuJoCo ``solref``
         pair (for instance ``(0.02, 1.0)``: time constant [s], damping ratio; smoother gradients).
       cone: ``"pyramidal"`` or ``"elliptic"`` friction cone.
       integrator: ``"Euler"`` or ``"implicitfast"`` (MJCF spelling).
@@ -149,9 +153,7 @@ def contact_pair_count(scene: SceneSpec) -> int:
     n_cloth = scene.cloth.num_particles
     n_loose = int(np.asarray(scene.loose_particles).reshape(-1, 3).shape[0])
     n_world = (
-        1
-        + len(np.asarray(scene.rigid.capsules).reshape(-1, 7))
-        + len(np.asarray(scene.rigid.boxes).reshape(-1, 10))
+        1 + len(np.asarray(scene.rigid.capsules).reshape(-1, 7)) + len(np.asarray(scene.rigid.boxes).reshape(-1, 10))
     )
     return n_cloth * n_world + n_loose * (n_world + n_cloth) + n_loose * (n_loose - 1) // 2
 
@@ -173,6 +175,21 @@ def check_scene_size(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> No
         )
 
 
+def contact_solref(scene: SceneSpec, mass: float) -> tuple[float, float]:
+    """MuJoCo ``solref = (timeconst [s], dampratio)`` of a particle of ``mass`` [kg] in contact.
+
+    The scene's penalty ``k = contact_stiffness`` [N/m] and ``c = contact_damping`` [N s/m] give
+    ``timeconst = sqrt(m / k)`` and ``dampratio = c / (2 sqrt(k m))``. MuJoCo's contacts are explicit
+    in position, so the time constant is kept at least ``CONTACT_MIN_TIMECONST_STEPS`` substeps
+    (a particle squeezed between the tool and the ground otherwise gains energy) and the damping
+    ratio at least ``CONTACT_MIN_DAMPRATIO`` (no bouncing).
+    """
+    k, c = scene.contact_stiffness, scene.contact_damping
+    timeconst = max(float(np.sqrt(mass / k)), CONTACT_MIN_TIMECONST_STEPS * scene.substep_dt)
+    dampratio = max(float(c / (2.0 * np.sqrt(k * mass))), CONTACT_MIN_DAMPRATIO)
+    return timeconst, dampratio
+
+
 def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
     """MJCF text of one world of ``scene`` (see module docstring for the mapping)."""
     check_scene_size(scene, options)
@@ -180,14 +197,8 @@ def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
     verts = np.asarray(cloth.vertices, np.float64).reshape(-1, 3)
     loose = np.asarray(scene.loose_particles, np.float64).reshape(-1, 3)
     if options.contact_solref is None:
-        solref = (
-            -scene.contact_stiffness / cloth.particle_mass,
-            -scene.contact_damping / cloth.particle_mass,
-        )
-        loose_solref = (
-            -scene.contact_stiffness / scene.loose_mass,
-            -scene.contact_damping / scene.loose_mass,
-        )
+        solref = contact_solref(scene, cloth.particle_mass)
+        loose_solref = contact_solref(scene, scene.loose_mass)
     else:
         solref = loose_solref = tuple(options.contact_solref)
     friction = f"{scene.friction:.6g} 0.005 0.0001"
@@ -236,13 +247,9 @@ def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
         ]
 
     for i, v in enumerate(verts):
-        lines += particle(
-            f"p{i}", v, cloth.particle_radius, cloth.particle_mass, _CLOTH_CONTYPE, _CLOTH_CONAFF, solref
-        )
+        lines += particle(f"p{i}", v, cloth.particle_radius, cloth.particle_mass, _CLOTH_CONTYPE, _CLOTH_CONAFF, solref)
     for i, v in enumerate(loose):
-        lines += particle(
-            f"l{i}", v, scene.loose_radius, scene.loose_mass, _LOOSE_CONTYPE, _LOOSE_CONAFF, loose_solref
-        )
+        lines += particle(f"l{i}", v, scene.loose_radius, scene.loose_mass, _LOOSE_CONTYPE, _LOOSE_CONAFF, loose_solref)
     lines.append("  </worldbody>")
 
     pairs, rest, stiffness, damping = cloth_springs(scene)
@@ -327,9 +334,7 @@ def _world_rollout(statics: _Statics, model, data0, rest, q, qd, rigid_poses, gr
         carry, _ = jax.lax.scan(substep, carry, (poses, targets))
         return carry, carry.qpos.reshape(-1, 3) + rest
 
-    init = _Carry(
-        qpos=(q - rest).reshape(-1), qvel=qd.reshape(-1), qacc_warmstart=jnp.zeros_like(qd.reshape(-1))
-    )
+    init = _Carry(qpos=(q - rest).reshape(-1), qvel=qd.reshape(-1), qacc_warmstart=jnp.zeros_like(qd.reshape(-1)))
     xs = (rigid_poses[:-1], rigid_poses[1:], grasp_targets[:-1], grasp_targets[1:])
     final, traj = jax.lax.scan(frame, init, xs)
     traj = jnp.concatenate([q[None], traj], axis=0)
@@ -375,8 +380,9 @@ class MjxRollout:
         self.num_particles = scene.num_particles
         self.mjcf = build_mjcf(scene, options)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
-        self.model = mjx.put_model(self.mj_model)
-        self.data0 = mjx.make_data(self.model)
+        # impl="jax": the differentiable implementation, also where Warp is installed.
+        self.model = mjx.put_model(self.mj_model, impl="jax")
+        self.data0 = mjx.make_data(self.model, impl="jax")
         dtype = self.data0.qpos.dtype
         rest = np.concatenate(
             [
@@ -400,9 +406,7 @@ class MjxRollout:
         q = jnp.broadcast_to(self.rest_positions, (self.num_worlds,) + self.rest_positions.shape)
         return SimState(particle_q=q, particle_qd=jnp.zeros_like(q))
 
-    def __call__(
-        self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array
-    ) -> tuple[SimState, jax.Array]:
+    def __call__(self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array) -> tuple[SimState, jax.Array]:
         """Run ``num_frames`` frames for every world (shapes in the class docstring)."""
         b, f, p = self.num_worlds, self.num_frames, self.num_particles
         g = len(self._statics.grasp_indices)
@@ -470,6 +474,13 @@ def make_backend(**options) -> MjxBackend:
 # ---------------------------------------------------------------------------------------------
 # Small backend-neutral scenes (tests, cross-backend check, benchmarks)
 # ---------------------------------------------------------------------------------------------
+#: Pusher box of :func:`patch_scene`: offset beyond the patch edge [m], half extents [m], and the
+#: initial gap between the box face and the sphere [m].
+PUSHER_OFFSET = 0.05
+PUSHER_HALF_EXTENTS = (0.01, 0.02, 0.02)
+PUSHER_GAP = 0.005
+
+
 def patch_scene(
     resolution: int = 4,
     size: float = 0.1,
@@ -479,6 +490,7 @@ def patch_scene(
     substeps: int = 8,
     frame_dt: float = 1.0 / 60.0,
     grasp_corner: bool = True,
+    pusher: bool = False,
 ) -> SceneSpec:
     """A square cloth patch above the ground and a capsule tool: the small scene MJX is made for.
 
@@ -489,6 +501,9 @@ def patch_scene(
       num_loose: loose spheres on a line above the patch (0 for none).
       substeps, frame_dt: integration settings [-], [s].
       grasp_corner: hold particle 0 (else an empty grasp set).
+      pusher: add a box to the tool at body-frame ``x = size/2 + PUSHER_OFFSET`` and one loose sphere
+        (``loose_radius``) just beyond it in +x, dropped from ``height + 0.02`` (the "rigid body
+        dropped and pushed" of the cross-backend check; it comes after any ``num_loose`` spheres).
 
     Returns:
       A :class:`SceneSpec` with the patch centred at the origin.
@@ -519,11 +534,19 @@ def patch_scene(
         ],
         axis=-1,
     ).reshape(-1, 3)
+    boxes = np.zeros((0, 10))
+    loose_radius = 0.01
+    if pusher:
+        box_x = half + PUSHER_OFFSET
+        boxes = np.array([[box_x, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, *PUSHER_HALF_EXTENTS]])
+        sphere_x = box_x + PUSHER_HALF_EXTENTS[0] + loose_radius + PUSHER_GAP
+        loose = np.concatenate([loose, [[sphere_x, 0.0, height + 0.02]]], axis=0)
     return SceneSpec(
         cloth=ClothSpec(vertices=vertices, faces=np.asarray(faces, np.int32).reshape(-1, 3)),
+        loose_radius=loose_radius,
         rigid=RigidSpec(
             capsules=capsule,
-            boxes=np.zeros((0, 10)),
+            boxes=boxes,
             surface_points=surface,
             mesh_vertices=surface,
             mesh_faces=np.zeros((0, 3), np.int32),

@@ -1,0 +1,289 @@
+"""A Franka-Panda-like 7-DoF arm: MJCF from published kinematics, MJX kinematics, IK, reachability.
+
+The arm is written from the Panda's published modified (Craig) Denavit-Hartenberg parameters
+(Franka Emika, "Robot and interface specifications": ``a`` [m], ``d`` [m], ``alpha`` [rad] per
+joint, flange ``d = 0.107``) and joint limits, with a hand frame 0.1034 m past the flange
+rotated by -pi/4 about z (the tool centre point between the fingers; z is the approach axis).
+Collision geometry is capsules along the links and a box for the hand: primitives only, no
+downloaded assets. :func:`panda_mjcf` returns the model text.
+
+Everything numeric is a pure JAX function over ``(..., 7)`` arrays and differentiable:
+
+* :func:`forward_kinematics` ``q (..., 7) [rad] -> ee_pose (..., 7)`` in the arm base frame
+  (MJX ``kinematics`` on the arm model; pose layout ``[px, py, pz, qx, qy, qz, qw]``).
+* :func:`solve_ik` ``(ee_poses (..., 7), base_pose (7,), q_init (..., 7))`` ->
+  ``(q (..., 7), residual (..., 2) = [position m, rotation rad], reachable (...,) bool)``:
+  damped least squares with joint limits, a fixed iteration count (:data:`IK_ITERATIONS`).
+* :func:`reachability_cost` ``(ee_poses (..., 7), arm_base_pose (7,)) -> (...)``: IK from
+  :data:`IK_SEEDS`, best seed kept, cost
+  ``(|dp| / POSITION_SCALE)^2 + (|dw| / ROTATION_SCALE)^2 + LIMIT_WEIGHT * limit_penalty(q)``.
+  Its gradient with respect to the poses is taken at the IK solution held fixed (envelope
+  theorem: at a minimiser over ``q`` the derivative of the minimum is the partial derivative in
+  the pose), so it costs one forward-kinematics Jacobian, not a backward pass through the solver.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import geometry
+
+# ---------------------------------------------------------------------------------------------
+# Published Panda kinematics (modified DH, Craig convention): (a [m], d [m], alpha [rad]) of joint i
+# ---------------------------------------------------------------------------------------------
+PANDA_DH = (
+    (0.0, 0.333, 0.0),
+    (0.0, 0.0, -np.pi / 2),
+    (0.0, 0.316, np.pi / 2),
+    (0.0825, 0.0, np.pi / 2),
+    (-0.0825, 0.384, -np.pi / 2),
+    (0.0, 0.0, np.pi / 2),
+    (0.088, 0.0, np.pi / 2),
+)
+#: Flange offset along the last joint axis [m].
+PANDA_FLANGE_D = 0.107
+#: Tool centre point past the flange [m] and its rotation about z [rad].
+PANDA_HAND_D = 0.1034
+PANDA_HAND_YAW = -np.pi / 4
+#: Joint limits [rad], published.
+PANDA_JOINT_LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+PANDA_JOINT_UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+#: The Panda's "ready" configuration [rad].
+PANDA_READY = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
+#: Collision capsule radius per link [m] (approximate outer shell).
+_LINK_RADII = (0.06, 0.06, 0.06, 0.055, 0.055, 0.05, 0.045)
+
+# ---------------------------------------------------------------------------------------------
+# IK and cost settings
+# ---------------------------------------------------------------------------------------------
+IK_ITERATIONS = 60
+#: Damping of the least-squares step (Levenberg-Marquardt lambda).
+IK_DAMPING = 0.05
+#: Largest joint step per IK iteration [rad].
+IK_MAX_STEP = 0.3
+#: Weight of the rotation residual [m/rad] in the IK least squares.
+IK_ROTATION_WEIGHT = 0.2
+#: IK seeds [rad]: the ready pose and an elbow/wrist variant.
+IK_SEEDS = np.stack(
+    [
+        PANDA_READY,
+        np.array([0.0, 0.3, 0.0, -1.8, 0.0, 2.1, np.pi / 4]),
+        np.array([0.0, -1.2, 0.0, -2.6, 0.0, 1.0, 0.785]),
+    ]
+)
+#: A pose counts as reachable when the IK residual is below these tolerances.
+REACH_POSITION_TOL = 0.005  # [m]
+REACH_ROTATION_TOL = 0.05  # [rad]
+#: Cost scales: a residual of this size costs 1.
+POSITION_SCALE = 0.01  # [m]
+ROTATION_SCALE = 0.1  # [rad]
+#: Joint-limit margin [rad] inside which the limit penalty grows quadratically, and its weight.
+LIMIT_MARGIN = 0.1
+LIMIT_WEIGHT = 1.0
+
+
+def panda_mjcf() -> str:
+    """MJCF text of the arm: 7 hinge joints with limits, capsule links, a box hand, ``ee`` body."""
+    lines = [
+        '<mujoco model="panda_like">',
+        '  <compiler angle="radian" autolimits="true"/>',
+        "  <worldbody>",
+        '    <geom name="base" type="cylinder" size="0.08 0.05" pos="0 0 0.05" contype="0" conaffinity="0"/>',
+    ]
+    indent = "    "
+    for i, (a, d, alpha) in enumerate(PANDA_DH):
+        pos = (a, -np.sin(alpha) * d, np.cos(alpha) * d)
+        quat = (np.cos(alpha / 2), np.sin(alpha / 2), 0.0, 0.0)  # wxyz, rotation about x
+        lo, hi = PANDA_JOINT_LOWER[i], PANDA_JOINT_UPPER[i]
+        # capsule from this joint's origin along the next link offset (in this body's frame)
+        if i + 1 < len(PANDA_DH):
+            na, nd, nalpha = PANDA_DH[i + 1]
+            end = (na, -np.sin(nalpha) * nd, np.cos(nalpha) * nd)
+        else:
+            end = (0.0, 0.0, PANDA_FLANGE_D)
+        if np.linalg.norm(end) < 1e-6:
+            end = (0.0, 0.0, 0.05)
+        lines += [
+            f'{indent}<body name="link{i + 1}" pos="{pos[0]:.6g} {pos[1]:.6g} {pos[2]:.6g}" '
+            f'quat="{quat[0]:.9g} {quat[1]:.9g} {quat[2]:.9g} {quat[3]:.9g}">',
+            f'{indent}  <joint name="joint{i + 1}" type="hinge" axis="0 0 1" range="{lo:.6g} {hi:.6g}"/>',
+            f'{indent}  <geom type="capsule" fromto="0 0 0 {end[0]:.6g} {end[1]:.6g} {end[2]:.6g}" '
+            f'size="{_LINK_RADII[i]:.6g}" mass="1"/>',
+        ]
+        indent += "  "
+    c, s = np.cos(PANDA_HAND_YAW / 2), np.sin(PANDA_HAND_YAW / 2)
+    lines += [
+        f'{indent}<body name="hand" pos="0 0 {PANDA_FLANGE_D:.6g}" quat="{c:.9g} 0 0 {s:.9g}">',
+        f'{indent}  <geom type="box" size="0.03 0.1 0.03" pos="0 0 0.03" mass="0.7"/>',
+        f'{indent}  <body name="ee" pos="0 0 {PANDA_HAND_D:.6g}"/>',
+        f"{indent}</body>",
+    ]
+    for _ in PANDA_DH:
+        indent = indent[:-2]
+        lines.append(f"{indent}</body>")
+    lines += ["  </worldbody>", "</mujoco>"]
+    return "\n".join(lines)
+
+
+@functools.cache
+def _arm_model():
+    """(mjx.Model, mjx.Data, ee body id) of the arm, built on first use (not at import)."""
+    import mujoco
+    from mujoco import mjx
+
+    mj_model = mujoco.MjModel.from_xml_string(panda_mjcf())
+    model = mjx.put_model(mj_model, impl="jax")
+    return (
+        model,
+        mjx.make_data(model, impl="jax"),
+        mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "ee"),
+    )
+
+
+def _rot_x(angle: float) -> np.ndarray:
+    return np.array([np.sin(angle / 2), 0.0, 0.0, np.cos(angle / 2)])
+
+
+def _fk_dh(q: jax.Array) -> jax.Array:
+    """The same chain as :func:`panda_mjcf`, composed directly from :data:`PANDA_DH` ``(..., 7)``."""
+    z = jnp.asarray([0.0, 0.0, 1.0], q.dtype)
+    pose = jnp.broadcast_to(geometry.pose_identity(q.dtype), q.shape[:-1] + (7,))
+    for i, (a, d, alpha) in enumerate(PANDA_DH):
+        link = np.concatenate([[a, -np.sin(alpha) * d, np.cos(alpha) * d], _rot_x(alpha)])
+        pose = geometry.pose_compose(pose, jnp.asarray(link, q.dtype))
+        joint = geometry.quat_from_axis_angle(z, q[..., i])
+        pose = geometry.pose_compose(pose, geometry.pose_from(jnp.zeros_like(joint[..., :3]), joint))
+    c, s = np.cos(PANDA_HAND_YAW / 2), np.sin(PANDA_HAND_YAW / 2)
+    hand = jnp.asarray([0.0, 0.0, PANDA_FLANGE_D, 0.0, 0.0, s, c], q.dtype)
+    tcp = jnp.asarray([0.0, 0.0, PANDA_HAND_D, 0.0, 0.0, 0.0, 1.0], q.dtype)
+    return geometry.pose_compose(geometry.pose_compose(pose, hand), tcp)
+
+
+def forward_kinematics(q: jax.Array, impl: str = "mjx") -> jax.Array:
+    """End-effector (TCP) pose ``(..., 7)`` in the arm base frame for joint angles ``q (..., 7)`` [rad].
+
+    ``impl="mjx"``: MJX ``kinematics`` on :func:`panda_mjcf` (the reference). ``impl="dh"``: the
+    same chain composed directly from the DH table in ``jax.numpy``; equal to the MJX result to
+    float32 rounding (tests/test_arm.py) and far cheaper to compile on CPU, so IK and the cost
+    use it by default (on this 2-core CPU, IK through MJX kinematics took ~120 s to compile).
+    """
+    if impl == "dh":
+        q = jnp.asarray(q, jnp.float32)
+        return _fk_dh(q)
+    if impl != "mjx":
+        raise ValueError(f"forward_kinematics: impl must be 'mjx' or 'dh', not {impl!r}")
+    from mujoco import mjx
+
+    model, data, ee = _arm_model()
+
+    def one(qi):
+        d = mjx.kinematics(model, data.replace(qpos=qi))
+        wxyz = d.xquat[ee]
+        return jnp.concatenate([d.xpos[ee], wxyz[1:], wxyz[:1]])
+
+    q = jnp.asarray(q)
+    flat = q.reshape(-1, 7).astype(data.qpos.dtype)
+    return jax.vmap(one)(flat).reshape(q.shape[:-1] + (7,))
+
+
+def pose_error(pose: jax.Array, target: jax.Array) -> jax.Array:
+    """``[dp (3) [m], dw (3) [rad]]``: target minus pose (world-frame rotation vector)."""
+    dp = target[..., :3] - pose[..., :3]
+    dw = geometry.quat_log(geometry.quat_multiply(target[..., 3:], geometry.quat_conjugate(pose[..., 3:])))
+    return jnp.concatenate([dp, dw], axis=-1)
+
+
+def limit_penalty(q: jax.Array) -> jax.Array:
+    """``sum_j relu(margin - distance to the nearer limit)^2 / margin^2`` ``(...)``, 0 well inside."""
+    lo, hi = jnp.asarray(PANDA_JOINT_LOWER, q.dtype), jnp.asarray(PANDA_JOINT_UPPER, q.dtype)
+    below = jax.nn.relu(LIMIT_MARGIN - (q - lo))
+    above = jax.nn.relu(LIMIT_MARGIN - (hi - q))
+    return jnp.sum(below**2 + above**2, axis=-1) / LIMIT_MARGIN**2
+
+
+def _ik_one(target: jax.Array, q0: jax.Array, fk_impl: str = "dh") -> jax.Array:
+    """Damped least-squares IK for one base-frame ``target (7,)`` from ``q0 (7,)``."""
+    lo, hi = jnp.asarray(PANDA_JOINT_LOWER, q0.dtype), jnp.asarray(PANDA_JOINT_UPPER, q0.dtype)
+    weights = jnp.asarray([1.0, 1.0, 1.0, IK_ROTATION_WEIGHT, IK_ROTATION_WEIGHT, IK_ROTATION_WEIGHT], q0.dtype)
+
+    def residual(q):
+        return weights * pose_error(forward_kinematics(q, fk_impl), target)
+
+    def body(q, _):
+        r = residual(q)
+        jac = jax.jacfwd(residual)(q)  # (6, 7)
+        jjt = jac @ jac.T + IK_DAMPING**2 * jnp.eye(6, dtype=q.dtype)
+        dq = -jac.T @ jnp.linalg.solve(jjt, r)
+        scale = jnp.minimum(1.0, IK_MAX_STEP / (jnp.max(jnp.abs(dq)) + 1e-12))
+        return jnp.clip(q + scale * dq, lo, hi), None
+
+    q, _ = jax.lax.scan(body, jnp.clip(q0, lo, hi), None, length=IK_ITERATIONS)
+    return q
+
+
+def _to_base(ee_poses: jax.Array, base_pose: jax.Array) -> jax.Array:
+    base = jnp.broadcast_to(jnp.asarray(base_pose, ee_poses.dtype), ee_poses.shape)
+    return geometry.pose_relative(base, ee_poses)
+
+
+def _residual_norms(q: jax.Array, target: jax.Array, fk_impl: str = "dh") -> jax.Array:
+    err = pose_error(forward_kinematics(q, fk_impl), target)
+    return jnp.stack([geometry.safe_norm(err[..., :3]), geometry.safe_norm(err[..., 3:])], axis=-1)
+
+
+def solve_ik(
+    ee_poses: jax.Array, base_pose: jax.Array, q_init: jax.Array | None = None, fk_impl: str = "dh"
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Batched IK of world-frame end-effector poses.
+
+    Args:
+      ee_poses: ``(..., 7)`` target TCP poses, world frame.
+      base_pose: ``(7,)`` pose of the arm base in the world.
+      q_init: ``(..., 7)`` [rad] initial joint angles (default: :data:`PANDA_READY`).
+      fk_impl: ``"dh"`` or ``"mjx"`` (see :func:`forward_kinematics`; static).
+
+    Returns:
+      ``(q (..., 7) [rad], residual (..., 2) [m, rad], reachable (...,) bool)``; ``q`` is within
+      the joint limits; ``reachable`` means residuals under :data:`REACH_POSITION_TOL` /
+      :data:`REACH_ROTATION_TOL`.
+    """
+    ee_poses = jnp.asarray(ee_poses, jnp.float32)
+    batch = ee_poses.shape[:-1]
+    target = _to_base(ee_poses, base_pose).reshape(-1, 7)
+    if q_init is None:
+        q_init = jnp.broadcast_to(jnp.asarray(PANDA_READY, target.dtype), target.shape)
+    q0 = jnp.broadcast_to(jnp.asarray(q_init, target.dtype), batch + (7,)).reshape(-1, 7)
+    q = jax.vmap(functools.partial(_ik_one, fk_impl=fk_impl))(target, q0)
+    res = _residual_norms(q, target, fk_impl)
+    reachable = (res[:, 0] < REACH_POSITION_TOL) & (res[:, 1] < REACH_ROTATION_TOL)
+    return q.reshape(batch + (7,)), res.reshape(batch + (2,)), reachable.reshape(batch)
+
+
+def _cost_at(q: jax.Array, target: jax.Array) -> jax.Array:
+    res = _residual_norms(q, target)
+    return (res[..., 0] / POSITION_SCALE) ** 2 + (res[..., 1] / ROTATION_SCALE) ** 2 + LIMIT_WEIGHT * limit_penalty(q)
+
+
+def reachability_cost(ee_poses: jax.Array, arm_base_pose: jax.Array) -> jax.Array:
+    """Differentiable reachability and joint-limit cost ``(...)`` of TCP poses ``(..., 7)``.
+
+    IK from every seed in :data:`IK_SEEDS`; the seed with the lowest cost is kept and the cost
+    is evaluated at its joint angles held fixed (see module docstring). Zero (up to solver
+    accuracy) for poses reached well inside the joint limits; grows with the squared residual
+    (1 per :data:`POSITION_SCALE` / :data:`ROTATION_SCALE`) and near the limits.
+    """
+    ee_poses = jnp.asarray(ee_poses, jnp.float32)
+    batch = ee_poses.shape[:-1]
+    target = _to_base(ee_poses, arm_base_pose).reshape(-1, 7)
+    seeds = jnp.asarray(IK_SEEDS, target.dtype)
+    ns = seeds.shape[0]
+    tiled = jnp.repeat(jax.lax.stop_gradient(target), ns, axis=0)
+    q_all = jax.vmap(_ik_one)(tiled, jnp.tile(seeds, (target.shape[0], 1))).reshape(-1, ns, 7)
+    cost_all = _cost_at(q_all, jax.lax.stop_gradient(target)[:, None])
+    best = jnp.argmin(cost_all, axis=1)
+    q_best = jax.lax.stop_gradient(jnp.take_along_axis(q_all, best[:, None, None], axis=1)[:, 0])
+    return _cost_at(q_best, target).reshape(batch)

@@ -1,0 +1,70 @@
+"""The fixed-iteration MJX solver adapter (smdjax.sim.mjx_solver): version guard, equality, reverse mode."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+mjx = pytest.importorskip("mujoco.mjx")
+
+from smdjax.sim import mjx_solver  # noqa: E402
+
+#: Forward results of the adapter and of ``mjx.step`` agree to float32 rounding.
+STEP_ATOL = 1e-6
+NUM_STEPS = 5
+
+# A sphere (three slide joints) pressed into the ground by gravity and a side push: contacts with friction.
+_MJCF = """
+<mujoco>
+  <option timestep="0.002" iterations="8" ls_iterations="8" solver="Newton"/>
+  <worldbody>
+    <geom type="plane" size="0 0 1" friction="0.5"/>
+    <body pos="0 0 0.0095">
+      <joint type="slide" axis="1 0 0"/><joint type="slide" axis="0 1 0"/><joint type="slide" axis="0 0 1"/>
+      <geom type="sphere" size="0.01" mass="0.003"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+@pytest.fixture(scope="module")
+def model_and_data():
+    mj_model = mujoco.MjModel.from_xml_string(_MJCF)
+    model = mjx.put_model(mj_model, impl="jax")
+    data = mjx.make_data(model, impl="jax").replace(qvel=jnp.array([0.2, 0.0, -0.1]))
+    return model, data
+
+
+def test_version_guard(monkeypatch):
+    mjx_solver.check_supported.__wrapped__()  # the installed versions are supported
+    monkeypatch.setattr(mjx_solver, "_versions", lambda: ("9.9.0", "9.9.0"))
+    with pytest.raises(RuntimeError, match="written against mujoco-mjx"):
+        mjx_solver.check_supported.__wrapped__()
+
+
+def _roll(step, model, data, num_steps=NUM_STEPS):
+    def body(d, _):
+        d = step(model, d)
+        return d, d.qpos
+
+    return jax.lax.scan(body, data, None, length=num_steps)[1]
+
+
+def test_adapter_equals_mjx_step_and_differentiates(model_and_data):
+    model, data = model_and_data
+    stock = jax.jit(lambda d: _roll(mjx.step, model, d))(data)
+    ours = jax.jit(lambda d: _roll(mjx_solver.step, model, d))(data)
+    assert np.asarray(ours)[-1, 2] < 0.0095  # it did push into the ground: the solver ran
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(stock), atol=STEP_ATOL)
+
+    def final_x(step, vx):
+        return _roll(step, model, data.replace(qvel=data.qvel.at[0].set(vx)))[-1, 0]
+
+    with pytest.raises(ValueError, match="[Rr]everse-mode differentiation does not work"):
+        jax.grad(lambda v: final_x(mjx.step, v))(0.2)  # why the adapter exists
+    grad = jax.grad(lambda v: final_x(mjx_solver.step, v))(0.2)
+    assert np.isfinite(float(grad)) and float(grad) > 0.0
