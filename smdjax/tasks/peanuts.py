@@ -4,8 +4,8 @@ A bag (two cloth layers stitched on three sides, open at x = length; :func:`smdj
 lies flat on the table in the bag frame: closed end at x = 0, opening towards +x. A pile of peanuts
 (loose particles, :func:`smdjax.scenes.scoop.peanut_pile`) lies beyond the opening and a scoop
 (:mod:`smdjax.scenes.scoop`, kinematic) beyond the pile. The scripted demonstration: robot B
-sweeps the scoop along the table through the pile (lip first, towards the bag) so the peanuts
-slide onto its floor, tips it back and lifts it; robot A lifts the top layer at the middle of the
+sweeps the scoop through the pile (lip first, towards the bag) with its floor flush with the
+table, so the lip passes under the peanuts and they end on the floor, tips it back and lifts it; robot A lifts the top layer at the middle of the
 opening; robot B brings the lip over the opening, inside the bag, and tips the scoop forward so the
 peanuts roll into the bag; robot A keeps holding the opening.
 
@@ -37,8 +37,8 @@ DEFAULT_CONFIG = {
     "seed": 0,
     "bag_ranges": {"length": [0.26, 0.32], "width": [0.24, 0.28]},  # [m]
     "scoop_ranges": dict(scoop_scene.DEFAULT_RANGES),
-    "peanut_count": [6, 9],  # inclusive range of the number of peanuts
-    "peanut_radius": 0.009,  # [m]
+    "peanut_count": [5, 7],  # inclusive range of the number of peanuts
+    "peanut_radius": 0.008,  # [m]
     "peanut_mass": 0.003,  # [kg]
     "cell_size": 0.04,  # cloth resolution [m]
     "bag_yaw_range_deg": [-8.0, 8.0],
@@ -47,7 +47,7 @@ DEFAULT_CONFIG = {
     "pile_offset_range": 0.02,  # lateral offset of the pile [m]
     "scoop_start_gap": 0.08,  # scoop lip beyond the pile's far edge at start [m]
     "sweep_past": 0.03,  # the back wall passes the pile centre by this much [m]
-    "sweep_pitch_deg": 10.0,  # lip down while sweeping: the floor is a ramp, the lip on the table
+    "sweep_floor_height": 0.0005,  # height of the floor's top surface while sweeping [m]
     "tilt_back_deg": 20.0,  # carrying tilt (lip up)
     "pour_tilt_deg": 35.0,  # pouring tilt (lip down)
     "pour_depth": 0.06,  # lip inside the opening while pouring [m]
@@ -186,10 +186,11 @@ class PeanutsTask:
         floor_z = scoop_scene.PLATE_THICKNESS + 1e-3
         start = np.asarray(instance.rigid_initial_pose, np.float64)
         # Body origin = back wall foot; lip at origin + length along body +x (= bag -x).
-        pitch = np.deg2rad(cfg["sweep_pitch_deg"])
-        sweep_z = 1e-3 + sp.length * np.sin(pitch) + scoop_scene.PLATE_THICKNESS * np.cos(pitch)
-        ready = self._local(instance, self._start_x(instance), pile_y, sweep_z, cfg["sweep_pitch_deg"])
-        swept = self._local(instance, pile_x - cfg["sweep_past"], pile_y, sweep_z, cfg["sweep_pitch_deg"])
+        # The floor's top surface slides along the table (the kinematic scoop may dip below it), so
+        # the lip passes under the peanuts instead of pushing them.
+        sweep_z = cfg["sweep_floor_height"]
+        ready = self._local(instance, self._start_x(instance), pile_y, sweep_z, 0.0)
+        swept = self._local(instance, pile_x - cfg["sweep_past"], pile_y, sweep_z, 0.0)
         tilted = self._local(instance, pile_x - cfg["sweep_past"], pile_y, floor_z + 0.03, -cfg["tilt_back_deg"])
         # Pour: the lip (body x = length) at pour_depth inside the opening and pour_height up.
         tilt = np.deg2rad(cfg["pour_tilt_deg"])
