@@ -5,9 +5,10 @@ lies flat on the table in the bag frame: closed end at x = 0, opening towards +x
 (loose particles, :func:`smdjax.scenes.scoop.peanut_pile`) lies beyond the opening and a scoop
 (:mod:`smdjax.scenes.scoop`, kinematic) beyond the pile. The scripted demonstration: robot B
 sweeps the scoop through the pile (lip first, towards the bag) with its floor flush with the
-table, so the lip passes under the peanuts and they end on the floor, tips it back and lifts it; robot A lifts the top layer at the middle of the
-opening; robot B brings the lip over the opening, inside the bag, and tips the scoop forward so the
-peanuts roll into the bag; robot A keeps holding the opening.
+table, so the lip passes under the peanuts and they end on the floor; it tips the scoop back and
+lifts it; robot A lifts the top layer at the middle of the opening; robot B brings the lip over
+the opening, inside the bag, and tips the scoop forward so the peanuts roll into the bag; robot A
+keeps holding the opening.
 
 Success (paper appendix: "all peanuts completely transferred into the bag"), a pure function of
 the final particles: every peanut centre lies inside the bag's outline (``0 <= x <= length``,
