@@ -156,6 +156,7 @@ class OptimResult:
     loss_history: np.ndarray
     terms: dict
     initial_terms: dict
+    terms_history: list
     wall_time: float
 
 
@@ -232,6 +233,7 @@ def optimize_stage(
     )
     history = []
     initial_terms = None
+    terms_history = []
     best_delta, best_loss, best_terms = np.asarray(delta), np.inf, None
     for i in range(config.steps):
         new_delta, opt_state, _, terms = step(delta, opt_state, noise, *args)
@@ -242,8 +244,9 @@ def optimize_stage(
             best_delta, best_loss = np.asarray(delta), float(per_world[0])
             best_terms = {key: float(np.asarray(v)[0]) for key, v in terms.items()}
         history.append(per_world)
+        terms_history.append({key: float(np.asarray(v)[0]) for key, v in terms.items()})
         if initial_terms is None:
-            initial_terms = {key: float(np.asarray(v)[0]) for key, v in terms.items()}
+            initial_terms = terms_history[0]
         if progress is not None:
             progress(i, float(per_world[0]))
         delta = new_delta
@@ -259,5 +262,6 @@ def optimize_stage(
         loss_history=np.asarray(history),
         terms=best_terms,
         initial_terms=initial_terms,
+        terms_history=terms_history,
         wall_time=time.perf_counter() - t0,
     )
