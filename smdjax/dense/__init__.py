@@ -1,1 +1,50 @@
-"""Placeholder package created by the layout; filled by its issue."""
+"""Dense correspondences (C_dense): a Flax NNX PointNet++ giving per-point unit-norm embeddings.
+
+The correspondence score of two points is the dot product of their embeddings, in ``[-1, 1]``.
+Trained by the project's own script (``experiments/train_dense.py``): a planar teacher on XY
+projections of near-flat states, a 3D student distilled from it, then fine-tuned with the paper's
+L_CD, L_CO and L_C2F (see ``docs/dense.md``). A small checkpoint ships with the package.
+
+API used by the rest of smdjax::
+
+    model = load_model()                                   # committed checkpoint
+    emb = embed(model, points)                             # (N, 3) [m] -> (N, 64)
+    idx, score = match(query_emb, target_points, target_emb)
+    positions, confidence = track_keypoints(model, demo_points, demo_kp_idx, current_points)
+    positions, confidence = transfer_keypoints(model, src_points, src_kp_xyz, target_points)
+
+The keypoint functions return a :class:`KeypointMatch` (it unpacks as ``positions, confidence``)
+that also holds ``low_confidence`` flags; a :class:`LowConfidenceWarning` is issued when any
+keypoint's score is below :data:`LOW_CONFIDENCE_THRESHOLD` or fails the cycle check.
+Importing this package does no work (no JAX compilation, no file access).
+"""
+
+from smdjax.dense.checkpoint import CheckpointError, load_model, save_model
+from smdjax.dense.matching import (
+    CYCLE_TOLERANCE,
+    LOW_CONFIDENCE_THRESHOLD,
+    KeypointMatch,
+    LowConfidenceWarning,
+    embed,
+    match,
+    track_keypoints,
+    transfer_keypoints,
+)
+from smdjax.dense.network import NetworkConfig, PointNet2, make_network
+
+__all__ = [
+    "CYCLE_TOLERANCE",
+    "LOW_CONFIDENCE_THRESHOLD",
+    "CheckpointError",
+    "KeypointMatch",
+    "LowConfidenceWarning",
+    "NetworkConfig",
+    "PointNet2",
+    "embed",
+    "load_model",
+    "make_network",
+    "match",
+    "save_model",
+    "track_keypoints",
+    "transfer_keypoints",
+]

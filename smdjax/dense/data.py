@@ -1,0 +1,515 @@
+"""Training and evaluation data for the dense model: deformed objects seen as partial noisy clouds.
+
+Objects come from the procedural families (``bag`` = :func:`smdjax.scenes.cloth.make_pocket`,
+``shirt``, ``backpack``). Each object is deformed procedurally (:func:`deform`: smooth random
+displacement fields, folds along random lines, rolls around a cylinder, lifts of a region with
+drape, an opened mouth, random rigid rotations in 3D) and observed with depth cameras from random
+directions by :func:`smdjax.observe.observe` (ray-cast, occluded, depth noise). Every observed point
+carries its triangle and barycentric weights, from which its template coordinates (shared
+family-wide parametrisation in ``[0, 1]^3``) and noise-free position are interpolated. Ground truth
+follows: two points correspond when their template coordinates agree (same object in two
+deformations: vertex identity; two objects of one family: the shared template), and the
+family's ordered skeleton vertices give the cross-object pairs of L_CO.
+
+Splits (see :class:`DataConfig`):
+
+* ``flat``: near-flat canonical states of the training objects seen from above (planar teacher);
+* ``mild``: mildly deformed, roughly upright states of the training objects (distillation);
+* ``train``: full 3D deformations in arbitrary poses of the training objects (fine-tuning);
+* ``test_seen``: held-out deformations of the training objects;
+* ``test_novel``: deformations of held-out objects of each family.
+
+A dataset is cached on disk (default ``~/.cache/smdjax/dense/<key>``, override with
+``SMDJAX_DENSE_CACHE`` or an explicit directory) as one ``.npz`` per split plus ``manifest.json``
+(generator version, config, seed, counts, SHA-256 of every file). Loading checks all of it: a
+stale or corrupt cache raises :class:`CacheError` or, with ``rebuild=True``, is regenerated;
+it is never half-read. Writes go to a temporary folder renamed into place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from smdjax import observe as obs_lib
+from smdjax.scenes import backpack as backpack_lib
+from smdjax.scenes import shirt as shirt_lib
+from smdjax.scenes.cloth import ClothMesh, make_pocket
+
+GENERATOR_VERSION = "smdjax.dense.data/1"
+SPLITS = ("flat", "mild", "train", "test_seen", "test_novel")
+FAMILIES = ("bag", "shirt", "backpack")
+# Padded length of the skeleton arrays (largest family skeleton: the bag's 2 x 8 x 5 = 80).
+MAX_SKELETON = 80
+# An observed point stands for a skeleton vertex when its noise-free position is this close [m].
+SKELETON_VISIBLE_TOL = 0.02
+# ... and its template coordinates this close (template units; layers differ by 1 in w).
+SKELETON_TEMPLATE_TOL = 0.08
+# Bag family sizes [m] (length from the closed end to the opening, width across).
+BAG_RANGES = {"length": (0.55, 0.80), "width": (0.25, 0.38)}
+
+
+class CacheError(RuntimeError):
+    """A dataset cache is missing, stale (other generator version or config) or corrupt."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """What to generate (hashable; part of the cache key).
+
+    Attributes:
+      families: shape families to draw objects from.
+      train_objects: training ("seen") objects per family.
+      novel_objects: held-out objects per family.
+      flat_per_object, mild_per_object, train_per_object, test_per_object: observations per
+        object in each split (``test_per_object`` for both test splits).
+      num_points: points per cloud N (padded with mask False when fewer were seen).
+      image_width, image_height: depth image size [pixels] of each camera.
+      views: cameras fused per observation (1 or 2).
+      depth_noise_std: depth noise [m].
+      mesh_spacing: grid spacing of the shirt/backpack meshes [m] (bags: about the same).
+      seed: master seed.
+    """
+
+    families: tuple[str, ...] = FAMILIES
+    train_objects: int = 6
+    novel_objects: int = 2
+    flat_per_object: int = 12
+    mild_per_object: int = 12
+    train_per_object: int = 40
+    test_per_object: int = 4
+    num_points: int = 1024
+    image_width: int = 64
+    image_height: int = 64
+    views: int = 2
+    depth_noise_std: float = 0.002
+    mesh_spacing: float = 0.035
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DataConfig:
+        d = dict(d)
+        if "families" in d:
+            d["families"] = tuple(d["families"])
+        return cls(**d)
+
+    def key(self) -> str:
+        blob = json.dumps({"version": GENERATOR_VERSION, **self.to_dict()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------------------------
+# Objects
+# --------------------------------------------------------------------------------------------
+def make_object(family: str, rng: np.random.Generator, spacing: float = 0.035) -> ClothMesh:
+    """Draw one object of ``family`` with random size parameters (canonical flat pose)."""
+    if family == "bag":
+        length = rng.uniform(*BAG_RANGES["length"])
+        width = rng.uniform(*BAG_RANGES["width"])
+        return make_pocket(length, width, max(2, round(length / spacing)), max(2, round(width / spacing)))
+    if family == "shirt":
+        return shirt_lib.make_shirt(shirt_lib.sample_shirt_params(rng), spacing=spacing)
+    if family == "backpack":
+        return backpack_lib.make_backpack(backpack_lib.sample_backpack_params(rng), spacing=spacing)
+    raise ValueError(f"unknown family {family!r}; known: {FAMILIES}")
+
+
+# --------------------------------------------------------------------------------------------
+# Procedural deformations (numpy, vertices (V, 3) [m] -> (V, 3) [m])
+# --------------------------------------------------------------------------------------------
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random rotation matrix ``(3, 3)`` (QR of a Gaussian matrix, sign-fixed)."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))[None, :]
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix ``(3, 3)`` of ``angle`` [rad] about unit ``axis (3,)`` (Rodrigues)."""
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def smooth_displacement(v: np.ndarray, rng: np.random.Generator, amplitude: float, waves: int = 4):
+    """Add a smooth random field ``sum_k a_k sin(w_k . x + phi_k)``; ``amplitude`` [m] per wave."""
+    size = np.ptp(v, axis=0).max()
+    out = v.copy()
+    for _ in range(waves):
+        freq = rng.normal(size=3) * (2 * np.pi / size) * rng.uniform(0.5, 1.5)
+        amp = rng.normal(size=3) * amplitude
+        out += amp[None, :] * np.sin(v @ freq + rng.uniform(0, 2 * np.pi))[:, None]
+    return out
+
+
+def fold(v: np.ndarray, rng: np.random.Generator, max_angle: float = np.pi * 0.95) -> np.ndarray:
+    """Fold along a random line through the object (in its current mean plane), smooth hinge."""
+    centre = v.mean(axis=0)
+    size = np.ptp(v, axis=0).max()
+    theta = rng.uniform(0, np.pi)
+    direction = np.array([np.cos(theta), np.sin(theta), 0.0])
+    normal = np.array([-np.sin(theta), np.cos(theta), 0.0])
+    point = centre + normal * rng.uniform(-0.3, 0.3) * size
+    s = (v - point) @ normal
+    angle = rng.uniform(0.3, 1.0) * max_angle * rng.choice([-1.0, 1.0])
+    band = 0.04 * size
+    phi = angle * np.clip(s / band, 0.0, 1.0)  # 0 on one side, full angle past the hinge band
+    axis_point = point + np.array([0.0, 0.0, 0.01 * np.sign(angle)])
+    out = v.copy()
+    for i in np.flatnonzero(s > 0):
+        r = rotation_about(direction, phi[i])
+        out[i] = axis_point + r @ (v[i] - axis_point)
+    return out
+
+
+def roll(v: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Bend the object around a cylinder whose axis lies in the XY plane (curvature 1/R)."""
+    size = np.ptp(v, axis=0).max()
+    theta = rng.uniform(0, np.pi)
+    along = np.array([np.cos(theta), np.sin(theta), 0.0])
+    across = np.array([-np.sin(theta), np.cos(theta), 0.0])
+    radius = size * rng.uniform(0.25, 1.0)
+    c = v.mean(axis=0)
+    a = (v - c) @ across
+    z = v[:, 2] - c[2]
+    ang = a / radius * rng.choice([-1.0, 1.0])
+    r = radius + z
+    new_a = r * np.sin(ang)
+    new_z = radius - r * np.cos(ang)
+    return c + ((v - c) @ along)[:, None] * along + new_a[:, None] * across + new_z[:, None] * np.array([0, 0, 1.0])
+
+
+def lift(v: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Lift a random vertex and let the cloth around it drape (Gaussian falloff, inward pull)."""
+    size = np.ptp(v, axis=0).max()
+    g = v[rng.integers(v.shape[0])]
+    d = np.linalg.norm(v - g, axis=1)
+    sigma = size * rng.uniform(0.2, 0.5)
+    w = np.exp(-((d / sigma) ** 2))
+    height = size * rng.uniform(0.1, 0.5)
+    out = v.copy()
+    out[:, 2] += height * w
+    out[:, :2] += (g[:2] - v[:, :2]) * (0.3 * w * (1 - w))[:, None]
+    return out
+
+
+def open_mouth(v: np.ndarray, mesh: ClothMesh, rng: np.random.Generator) -> np.ndarray:
+    """Lift the upper layer near the opening (``template u`` close to 1, ``w`` = 1)."""
+    u, w = mesh.template[:, 0], mesh.template[:, 2]
+    size = np.ptp(mesh.vertices, axis=0).max()
+    gap = size * rng.uniform(0.05, 0.25)
+    bump = np.sin(np.pi * np.clip(mesh.template[:, 1], 0, 1))
+    out = v.copy()
+    out[:, 2] += gap * (w > 0.5) * np.clip(u, 0, 1) ** 3 * bump
+    return out
+
+
+def deform(mesh: ClothMesh, rng: np.random.Generator, level: str) -> np.ndarray:
+    """A random deformed state ``(V, 3)`` [m] of ``mesh`` (object centred at the origin).
+
+    ``level``: ``"flat"`` (near-flat canonical state, random rotation about z only), ``"mild"``
+    (small folds and bumps, tilt below ~25 deg) or ``"full"`` (composition of folds, rolls, lifts,
+    smooth fields and an opened mouth, then a uniformly random 3D rotation in 80% of the cases).
+    """
+    v = mesh.vertices - mesh.vertices.mean(axis=0)
+    size = np.ptp(v, axis=0).max()
+    if level == "flat":
+        v = smooth_displacement(v, rng, 0.004 * size, waves=3)
+        return v @ rotation_about(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi)).T
+    if level == "mild":
+        if rng.random() < 0.5:
+            v = open_mouth(v, mesh, rng)
+        if rng.random() < 0.3:
+            v = lift(v, rng)
+        v = smooth_displacement(v, rng, 0.02 * size, waves=4)
+        tilt = rotation_about(np.append(rng.normal(size=2), 0.0), rng.uniform(0, 0.4))
+        return v @ (tilt @ rotation_about(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi))).T
+    if level != "full":
+        raise ValueError(f"unknown deformation level {level!r}")
+    if rng.random() < 0.5:
+        v = open_mouth(v, mesh, rng)
+    for _ in range(rng.integers(0, 3)):
+        v = fold(v, rng)
+    if rng.random() < 0.4:
+        v = roll(v, rng)
+    if rng.random() < 0.5:
+        v = lift(v, rng)
+    v = smooth_displacement(v, rng, rng.uniform(0.01, 0.05) * size, waves=5)
+    v = v - v.mean(axis=0)
+    if rng.random() < 0.8:
+        return v @ random_rotation(rng).T
+    return v @ rotation_about(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi)).T
+
+
+# --------------------------------------------------------------------------------------------
+# Observation
+# --------------------------------------------------------------------------------------------
+def random_cameras(vertices: np.ndarray, rng, config: DataConfig, top_down: bool) -> list:
+    """Cameras looking at the object's centre from random directions (upper hemisphere if ``top_down``)."""
+    centre = 0.5 * (vertices.min(0) + vertices.max(0))
+    radius = np.linalg.norm(vertices - centre, axis=1).max()
+    fov = 50.0
+    dist = 1.15 * radius / np.sin(np.deg2rad(0.5 * fov))
+    cams = []
+    for k in range(config.views):
+        if top_down:
+            d = np.array([*(rng.normal(size=2) * 0.25), 1.0])
+        else:
+            d = rng.normal(size=3)
+        d = d / np.linalg.norm(d)
+        up = np.cross(d, rng.normal(size=3))
+        up = up / np.linalg.norm(up)
+        cams.append(
+            obs_lib.Camera.from_fov(
+                f"v{k}",
+                centre + dist * d,
+                centre,
+                config.image_width,
+                config.image_height,
+                fov,
+                up=tuple(up),
+                near=0.01,
+                far=10.0,
+                depth_noise_std=config.depth_noise_std,
+            )
+        )
+    return cams
+
+
+def observe_state(mesh: ClothMesh, vertices: np.ndarray, rng, config: DataConfig, top_down: bool) -> dict:
+    """Observe ``mesh`` at ``vertices (V, 3)`` and label every point.
+
+    Returns a dict of one sample: ``points (N, 3) [m]``, ``mask (N,)``, ``template (N, 3)``,
+    ``true_points (N, 3) [m]`` (noise-free), ``skeleton_index (MAX_SKELETON,)``,
+    ``skeleton_valid (MAX_SKELETON,)``, ``diag () [m]`` (bounding-box diagonal of the deformed mesh).
+    """
+    scene = [obs_lib.SceneMesh(vertices, mesh.faces, obs_lib.DEFORMABLE_ID, mesh.family)]
+    ob = obs_lib.observe(random_cameras(vertices, rng, config, top_down), scene, rng)
+    n = config.num_points
+    count = ob.num_points
+    idx = rng.permutation(count)[:n]
+    faces, tri, bary = mesh.faces, ob.triangle_id[idx], ob.barycentric[idx]
+    out = {
+        "points": np.zeros((n, 3), np.float32),
+        "mask": np.zeros((n,), bool),
+        "template": np.zeros((n, 3), np.float32),
+        "true_points": np.zeros((n, 3), np.float32),
+    }
+    m = idx.size
+    out["points"][:m] = ob.points[idx]
+    out["mask"][:m] = True
+    out["template"][:m] = obs_lib.interpolate_vertex_attribute(faces, tri, bary, mesh.template)
+    out["true_points"][:m] = obs_lib.interpolate_vertex_attribute(faces, tri, bary, vertices)
+    skel = np.zeros(MAX_SKELETON, np.int32)
+    valid = np.zeros(MAX_SKELETON, bool)
+    if m:
+        # Nearest in template space (keeps the two layers apart), then checked in metres.
+        s = min(len(mesh.skeleton), MAX_SKELETON)
+        sk = mesh.skeleton[:s]
+        dt = np.linalg.norm(mesh.template[sk][:, None, :] - out["template"][None, :m, :], axis=-1)
+        nearest = np.argmin(dt, axis=1)
+        dx = np.linalg.norm(vertices[sk] - out["true_points"][nearest], axis=-1)
+        skel[:s] = nearest
+        valid[:s] = (dx < SKELETON_VISIBLE_TOL) & (dt[np.arange(s), nearest] < SKELETON_TEMPLATE_TOL)
+    out["skeleton_index"] = skel
+    out["skeleton_valid"] = valid
+    out["diag"] = np.float32(np.linalg.norm(np.ptp(vertices, axis=0)))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Dataset generation and cache
+# --------------------------------------------------------------------------------------------
+def _object_list(config: DataConfig):
+    """``[(family_index, object_index_in_family, is_novel, mesh)]`` for every object."""
+    objects = []
+    for fi, family in enumerate(config.families):
+        rng = np.random.default_rng([config.seed, 1000 + fi])
+        for k in range(config.train_objects + config.novel_objects):
+            mesh = make_object(family, rng, config.mesh_spacing)
+            objects.append((fi, k, k >= config.train_objects, mesh))
+    return objects
+
+
+def _split_plan(config: DataConfig, split: str):
+    level = {"flat": "flat", "mild": "mild"}.get(split, "full")
+    per = {
+        "flat": config.flat_per_object,
+        "mild": config.mild_per_object,
+        "train": config.train_per_object,
+        "test_seen": config.test_per_object,
+        "test_novel": config.test_per_object,
+    }[split]
+    return level, per, split == "test_novel"
+
+
+def generate_split(config: DataConfig, split: str, progress: bool = True) -> dict:
+    """Generate one split: a dict of stacked arrays (leading axis = sample).
+
+    Keys: those of :func:`observe_state` plus ``object_id`` (global object index),
+    ``family_id`` and ``deformation_id``. Deterministic for ``(config, split)``.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; known: {SPLITS}")
+    level, per, novel = _split_plan(config, split)
+    objects = [(i, o) for i, o in enumerate(_object_list(config)) if o[2] == novel]
+    samples = []
+    total = len(objects) * per
+    with tqdm(total=total, desc=f"dense data {split}", disable=not progress, leave=False) as bar:
+        for gid, (fi, _k, _, mesh) in objects:
+            for j in range(per):
+                rng = np.random.default_rng([config.seed, SPLITS.index(split), gid, j])
+                verts = deform(mesh, rng, level)
+                s = observe_state(mesh, verts, rng, config, top_down=level == "flat")
+                s.update(object_id=np.int32(gid), family_id=np.int32(fi), deformation_id=np.int32(j))
+                samples.append(s)
+                bar.update()
+    return {key: np.stack([s[key] for s in samples]) for key in samples[0]}
+
+
+def default_cache_root() -> Path:
+    """``$SMDJAX_DENSE_CACHE`` or ``~/.cache/smdjax/dense``."""
+    env = os.environ.get("SMDJAX_DENSE_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "smdjax" / "dense"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_dataset(config: DataConfig, directory: Path, progress: bool = True) -> Path:
+    """Generate every split and write it with its manifest into ``directory`` (atomically)."""
+    directory = Path(directory)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=directory.name + ".tmp", dir=directory.parent))
+    try:
+        files, counts = {}, {}
+        for split in SPLITS:
+            arrays = generate_split(config, split, progress)
+            name = f"{split}.npz"
+            np.savez(tmp / name, **arrays)
+            files[name] = _sha256(tmp / name)
+            counts[split] = int(arrays["points"].shape[0])
+        manifest = {
+            "generator_version": GENERATOR_VERSION,
+            "seed": config.seed,
+            "config": config.to_dict(),
+            "counts": counts,
+            "files": files,
+        }
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
+        if directory.exists():
+            shutil.rmtree(directory)
+        os.replace(tmp, directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return directory
+
+
+def check_cache(config: DataConfig, directory: Path) -> dict:
+    """Validate a cache folder against ``config``; returns its manifest or raises :class:`CacheError`."""
+    directory = Path(directory)
+    mpath = directory / "manifest.json"
+    if not mpath.is_file():
+        raise CacheError(f"dense data cache {directory}: no manifest.json (missing or half-written cache)")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CacheError(f"dense data cache {directory}: unreadable manifest.json ({e})") from e
+    if manifest.get("generator_version") != GENERATOR_VERSION:
+        raise CacheError(
+            f"dense data cache {directory}: stale, generator version {manifest.get('generator_version')!r}"
+            f" != {GENERATOR_VERSION!r}"
+        )
+    if manifest.get("config") != json.loads(json.dumps(config.to_dict())):
+        raise CacheError(f"dense data cache {directory}: stale, written for another data config")
+    for name, digest in manifest.get("files", {}).items():
+        path = directory / name
+        if not path.is_file():
+            raise CacheError(f"dense data cache {directory}: file {name} is missing")
+        if _sha256(path) != digest:
+            raise CacheError(f"dense data cache {directory}: file {name} is corrupt (checksum mismatch)")
+    if set(manifest.get("files", {})) != {f"{s}.npz" for s in SPLITS}:
+        raise CacheError(f"dense data cache {directory}: manifest lists the wrong files")
+    return manifest
+
+
+def load_dataset(
+    config: DataConfig,
+    directory: str | Path | None = None,
+    rebuild: bool = True,
+    progress: bool = True,
+) -> dict[str, dict[str, np.ndarray]]:
+    """Load (generating or regenerating as needed) the dataset of ``config``.
+
+    Args:
+      config: what to generate. directory: cache folder (default
+        ``default_cache_root() / config.key()``). rebuild: regenerate a missing, stale or corrupt
+        cache; if False such a cache raises :class:`CacheError`. progress: tqdm bars.
+
+    Returns:
+      ``{split: {key: array}}`` for every split of :data:`SPLITS`.
+    """
+    directory = Path(directory) if directory is not None else default_cache_root() / config.key()
+    try:
+        manifest = check_cache(config, directory)
+    except CacheError:
+        if not rebuild:
+            raise
+        write_dataset(config, directory, progress)
+        manifest = check_cache(config, directory)
+    out = {}
+    for split in SPLITS:
+        try:
+            with np.load(directory / f"{split}.npz") as z:
+                out[split] = {k: z[k] for k in z.files}
+        except Exception as e:  # checksum passed but the archive does not parse
+            raise CacheError(f"dense data cache {directory}: cannot read {split}.npz ({e})") from e
+        if out[split]["points"].shape[0] != manifest["counts"][split]:
+            raise CacheError(f"dense data cache {directory}: {split} count differs from the manifest")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Ground-truth correspondences
+# --------------------------------------------------------------------------------------------
+def template_correspondence(
+    source_template: np.ndarray,
+    source_mask: np.ndarray,
+    target_template: np.ndarray,
+    target_mask: np.ndarray,
+    tol: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth match of every source point: the target point nearest in template space.
+
+    Args:
+      source_template: ``(N, 3)``; source_mask: ``(N,)``; target_template: ``(M, 3)``;
+      target_mask: ``(M,)``; tol: largest template distance of a valid match.
+
+    Returns:
+      ``(index (N,) int32 into the target, valid (N,) bool)``; a source point whose counterpart
+      is not visible in the target (no target point within ``tol``) is invalid.
+    """
+    d2 = np.sum((source_template[:, None, :] - target_template[None, :, :]) ** 2, axis=-1)
+    d2 = np.where(target_mask[None, :], d2, np.inf)
+    idx = np.argmin(d2, axis=1)
+    valid = source_mask & (np.sqrt(d2[np.arange(d2.shape[0]), idx]) < tol)
+    return idx.astype(np.int32), valid
