@@ -147,3 +147,23 @@ def test_peanuts_demonstration_succeeds():
     task = get_task("peanuts")
     demo = task.demonstrate(task.build(None, 0), get_backend("newton"))
     assert demo.success.success, demo.success.reason
+
+
+def test_user_meshes(tmp_path):
+    import trimesh
+
+    box = trimesh.creation.box((22.0, 16.0, 2.5))  # a book written in cm
+    path = tmp_path / "book.obj"
+    box.export(path)
+    task = get_task("book")
+    inst = task.build({**SMALL, "rigid_mesh": {"path": str(path), "units": "cm"}}, 0)
+    np.testing.assert_allclose(np.ptp(inst.scene.rigid.mesh_vertices, axis=0), [0.22, 0.16, 0.025], atol=1e-6)
+    assert inst.extras["rigid_regions"]["grasp"].size > 0
+    assert not task.success(inst, inst.scene.cloth.vertices, inst.rigid_initial_pose).success
+    sheet = trimesh.creation.box((0.4, 0.3, 0.002))
+    cloth_path = tmp_path / "sheet.ply"
+    sheet.export(cloth_path)
+    with pytest.raises(ValueError, match="has no region"):
+        get_task("hanger").build({**SMALL, "deformable_mesh": str(cloth_path)}, 0)
+    with pytest.raises(Exception, match="implausible scale"):
+        task.build({**SMALL, "rigid_mesh": str(path)}, 0)  # cm file read as metres

@@ -96,7 +96,12 @@ class BookTask:
         user_rigid, user_cloth = common.user_meshes(cfg, seed)
         mesh = user_cloth or backpack_scene.make_backpack(bp, spacing=cfg["cell_size"])
         rigid = user_rigid or book_scene.make_book(kp, seed=seed)
-        rigid_regions = book_scene.book_regions(kp, rigid.surface_points)
+        rigid_regions = (
+            common.generic_rigid_regions(rigid.surface_points)
+            if user_rigid
+            else book_scene.book_regions(kp, rigid.surface_points)
+        )
+        common.require_regions(self.name, mesh, ["front", "back"])
 
         yaw = np.deg2rad(rng.uniform(*cfg["backpack_yaw_range_deg"]))
         offset = rng.uniform(-1.0, 1.0, 2) * cfg["backpack_offset_range"]

@@ -24,6 +24,8 @@ from ..scenes.primitives import quat_mul, quat_rotate_np, sample_uniform, transf
 
 # Trimmed rigid fit of a deformable's frame: share of worst-fitting points dropped, refits.
 FIT_TRIM = 0.3
+# Surface points of a user rigid mesh that form its "grasp" region.
+GENERIC_GRASP_POINTS = 32
 FIT_ITERATIONS = 2
 # Triangles whose xy-projection is smaller than this [m^2] are skipped by the layer test.
 _MIN_PROJECTED_AREA = 1e-10
@@ -259,6 +261,22 @@ def angle_deg(u: np.ndarray, v: np.ndarray, unsigned: bool = False) -> float:
 def rigid_points_world(instance, rigid_pose: np.ndarray) -> np.ndarray:
     """``(N, 3)`` surface points of the instance's rigid body at ``rigid_pose``."""
     return transform_points_np(np.asarray(rigid_pose, np.float64), instance.scene.rigid.surface_points)
+
+
+def generic_rigid_regions(surface_points: np.ndarray, count: int = GENERIC_GRASP_POINTS) -> dict:
+    """Regions of a user rigid body: ``grasp`` = the ``count`` surface points nearest its origin."""
+    d = np.linalg.norm(np.asarray(surface_points), axis=1)
+    return {"grasp": np.argsort(d, kind="stable")[:count].astype(np.int32)}
+
+
+def require_regions(task: str, mesh: ClothMesh, names) -> None:
+    """Raise a clear error if a (user) deformable lacks regions the task's demonstration needs."""
+    missing = [n for n in names if n not in mesh.regions]
+    if missing:
+        raise ValueError(
+            f"{task}: the deformable mesh has no region(s) {missing} (it has {sorted(mesh.regions)}); the "
+            f"scripted demonstration needs them: use the procedural {task} deformable or add these regions"
+        )
 
 
 def user_meshes(cfg: dict, seed: int):

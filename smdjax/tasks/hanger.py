@@ -95,7 +95,14 @@ class HangerTask:
         user_rigid, user_cloth = common.user_meshes(cfg, seed)
         mesh = user_cloth or shirt_scene.make_shirt(sp, spacing=cfg["cell_size"])
         rigid = user_rigid or hanger_scene.make_hanger(hp, seed=seed)
-        rigid_regions = hanger_scene.hanger_regions(hp, rigid.surface_points)
+        rigid_regions = (
+            common.generic_rigid_regions(rigid.surface_points)
+            if user_rigid
+            else hanger_scene.hanger_regions(hp, rigid.surface_points)
+        )
+        common.require_regions(
+            self.name, mesh, ["front", "back", "seams", "collar_back", "shoulder_left", "shoulder_right"]
+        )
 
         yaw = np.deg2rad(rng.uniform(*cfg["shirt_yaw_range_deg"]))
         offset = rng.uniform(-1.0, 1.0, 2) * cfg["shirt_offset_range"]

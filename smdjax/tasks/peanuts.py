@@ -96,7 +96,12 @@ class PeanutsTask:
         cells_y = max(4, int(round(size["width"] / cfg["cell_size"])))
         mesh = user_cloth or make_pocket(size["length"], size["width"], cells_x, cells_y, skeleton_shape=(5, 4))
         rigid = user_rigid or scoop_scene.make_scoop(sp, seed=seed)
-        rigid_regions = scoop_scene.scoop_regions(sp, rigid.surface_points)
+        rigid_regions = (
+            common.generic_rigid_regions(rigid.surface_points)
+            if user_rigid
+            else scoop_scene.scoop_regions(sp, rigid.surface_points)
+        )
+        common.require_regions(self.name, mesh, ["opening_top", "top", "bottom"])
 
         yaw = np.deg2rad(rng.uniform(*cfg["bag_yaw_range_deg"]))
         offset = rng.uniform(-1.0, 1.0, 2) * cfg["bag_offset_range"]
