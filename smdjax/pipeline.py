@@ -210,6 +210,10 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                     jnp.asarray(rigid_pairs), state.particle_q[0][jnp.asarray(deform_particles)]
                 )
                 fractions = jnp.arange(1, opt.num_waypoints + 1) / opt.num_waypoints
+                if opt.initial_guess not in ("kabsch", "stay"):
+                    raise ValueError(f"optim.initial_guess must be 'kabsch' or 'stay', got {opt.initial_guess!r}")
+                if opt.initial_guess == "stay":
+                    goal = jnp.asarray(pose)
                 reference = np.asarray(
                     geometry.pose_interpolate(jnp.asarray(pose)[None], goal[None], fractions), np.float32
                 )

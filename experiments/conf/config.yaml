@@ -28,6 +28,13 @@ optim:
   smoothing_std: 0.01
   w_pos: 1.0
   w_ori: 0.1
+  w_smooth: 0.05
+  w_table: 50.0
+  table_clearance: 0.015
+  clip_norm: 1.0
+  initial_guess: kabsch   # kabsch | stay
+  through_simulation: true
+  seed: 0
 output_dir: outputs
 hydra:
   run:

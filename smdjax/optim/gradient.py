@@ -64,6 +64,9 @@ class OptimConfig:
     # Ablation switch: False stops the gradient through the simulated deformable keypoints, so only
     # the rigid path k_r = phi_r(P_ee) is differentiated (the rollout still runs).
     through_simulation: bool = True
+    # First guess of the waypoints: "kabsch" (pose aligning the rigid C_sparse keypoints with the
+    # deformable ones, reached along a geodesic) or "stay" (all waypoints at the current pose).
+    initial_guess: str = "kabsch"
 
 
 @jax.tree_util.register_dataclass
