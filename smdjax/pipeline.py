@@ -235,6 +235,12 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
             else:
                 reference = warm
             say(f"optimise (replan {replan})", 0.2 + 0.7 * (1 - remaining / config.horizon_frames))
+            # warm-started re-plans refine: fewer iterations at the final learning rate
+            stage_opt = (
+                opt
+                if warm is None
+                else dataclasses.replace(opt, steps=opt.replan_steps, learning_rate=2 * opt.final_learning_rate)
+            )
             result = optimize_stage(
                 rollout,
                 batch_state,
@@ -242,10 +248,10 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                 reference,
                 targets,
                 problem,
-                opt,
-                step_fn=make_stage_step(rollout, opt),
+                stage_opt,
+                step_fn=make_stage_step(rollout, stage_opt),
             )
-            iterations += opt.steps
+            iterations += stage_opt.steps
             loss_history.append(result.loss_history)
             if initial_loss is None:
                 initial_loss = float(result.loss_history[0][0])

@@ -20,9 +20,10 @@ closed_loop:
   chunk_frames: 15
   lift_frames: 10
 optim:
-  steps: 15
-  learning_rate: 0.005
-  final_learning_rate: 0.001
+  steps: 40               # first plan of the interaction stage
+  replan_steps: 10        # each warm-started re-plan of the closed loop
+  learning_rate: 0.05
+  final_learning_rate: 0.005
   num_waypoints: 3
   restarts: 4
   smoothing_std: 0.01
@@ -32,7 +33,7 @@ optim:
   w_table: 50.0
   table_clearance: 0.015
   clip_norm: 1.0
-  initial_guess: kabsch   # kabsch | stay
+  initial_guess: stay     # stay (all waypoints at the current pose) | kabsch
   through_simulation: true
   seed: 0
 output_dir: outputs

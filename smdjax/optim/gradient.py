@@ -47,9 +47,10 @@ class OptimizationError(RuntimeError):
 class OptimConfig:
     """Static options of the waypoint optimiser (hashable; plain values)."""
 
-    steps: int = 15
-    learning_rate: float = 0.005
-    final_learning_rate: float = 0.001
+    steps: int = 40
+    learning_rate: float = 0.05
+    final_learning_rate: float = 0.005
+    replan_steps: int = 10  # iterations of each warm-started re-plan of the closed loop
     num_waypoints: int = 3
     restarts: int = 4  # worlds per rollout (smoothing samples)
     smoothing_std: float = 0.01  # [m] / [rad] std of the smoothing perturbations
@@ -66,7 +67,7 @@ class OptimConfig:
     through_simulation: bool = True
     # First guess of the waypoints: "kabsch" (pose aligning the rigid C_sparse keypoints with the
     # deformable ones, reached along a geodesic) or "stay" (all waypoints at the current pose).
-    initial_guess: str = "kabsch"
+    initial_guess: str = "stay"
 
 
 @jax.tree_util.register_dataclass
