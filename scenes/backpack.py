@@ -8,7 +8,8 @@ Panels share their edge vertices (one connected, consistently outward-wound surf
 
 Template coordinates: ``(x / height, y / width + 1/2, z / depth)``, so ``w`` = 0 on the back
 panel and 1 on the front. The skeleton is a 6 x 4 grid on the back and on the front panel (back
-first, ordered by u then v) plus 4 points along the bottom gusset.
+first, ordered by u then v; its last row lies on the opening, so the opening regions hold skeleton
+points) plus 4 points along the bottom gusset.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ DEFAULT_RANGES = {
     "width": [0.28, 0.36],  # [m]
     "depth": [0.025, 0.05],  # gusset width [m]
 }
-SKELETON_U = (0.1, 0.27, 0.44, 0.61, 0.78, 0.95)
+SKELETON_U = (0.1, 0.28, 0.46, 0.64, 0.82, 1.0)  # the last row lies on the opening
 SKELETON_V = (0.15, 0.38, 0.62, 0.85)
 # Vertex positions are merged across panels when closer than this [m].
 MERGE_TOL = 1e-9

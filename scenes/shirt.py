@@ -10,7 +10,7 @@ of the seams (shoulders, sides, sleeve top and bottom edges); the hem (x = 0), t
 Template coordinates (shared by the family): ``u = x / length``; ``v`` maps the left sleeve to
 ``[0, 0.25]``, the body to ``[0.25, 0.75]`` and the right sleeve to ``[0.75, 1]``; ``w`` = 0 back,
 1 front. The skeleton is a fixed list of template points per layer (body grid plus sleeves),
-each snapped to the nearest vertex of that layer.
+each snapped to the nearest vertex of that layer; two of them lie on the collar opening.
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ DEFAULT_LAYER_GAP = 0.006  # [m]
 # Skeleton template points per layer: a (u, v) grid on the body plus two points per sleeve.
 SKELETON_BODY_U = (0.1, 0.3, 0.5, 0.7, 0.9)
 SKELETON_BODY_V = (0.3, 0.4, 0.5, 0.6, 0.7)
+# Two skeleton points per layer on the collar opening, at v = 0.5 -+ this (inside every neck width).
+SKELETON_COLLAR_DV = 0.05
 # Collar regions: front-layer vertices within this distance [m] of the collar opening.
 COLLAR_DEPTH = 0.035
 
@@ -176,6 +178,7 @@ def _skeleton(tmpl: np.ndarray, back: np.ndarray, front: np.ndarray) -> np.ndarr
     """Template-ordered skeleton vertices: per layer (back first) the body grid then sleeves."""
     targets = [(u, v) for u in SKELETON_BODY_U for v in SKELETON_BODY_V]
     targets += [(0.9, 0.05), (0.9, 0.18), (0.9, 0.82), (0.9, 0.95)]
+    targets += [(1.0, 0.5 - SKELETON_COLLAR_DV), (1.0, 0.5 + SKELETON_COLLAR_DV)]  # collar left / right
     targets = np.asarray(targets)
     out, chosen = [], set()
     for layer in (back, front):

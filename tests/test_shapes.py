@@ -89,7 +89,9 @@ def test_shirt_topology_and_regions():
         assert set(idx) <= front and np.all(np.sign(m.vertices[idx, 1]) == sign)
         assert np.all(m.vertices[idx, 2] > 0)  # front layer, not stitched
     assert np.all(np.abs(m.vertices[m.regions["hem"], 1]) < half)
-    assert m.family == "shirt" and m.skeleton.size == 2 * (25 + 4)
+    for side in ("collar_left", "collar_right"):  # the planner's lift keypoints
+        assert np.isin(m.skeleton, m.regions[side]).any(), side
+    assert m.family == "shirt" and m.skeleton.size == 2 * (25 + 4 + 2)
 
 
 def test_backpack_is_open_on_top_only():
@@ -101,6 +103,7 @@ def test_backpack_is_open_on_top_only():
     assert np.all(m.vertices[m.regions["opening_front"], 2] == p.depth)
     assert np.all(m.vertices[m.regions["opening_back"], 2] == 0.0)
     assert np.array_equal(m.regions["opening_top"], m.regions["opening_front"])
+    assert np.isin(m.skeleton, m.regions["opening_top"]).sum() >= 2  # the planner's lift keypoint
 
 
 def test_rigid_regions_and_pile():
