@@ -1,0 +1,107 @@
+"""smdjax.dense API: the committed checkpoint loads and beats the xyz baseline; matching, confidence,
+corrupt checkpoints."""
+
+import json
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+
+import smdjax.dense as dense
+from smdjax.dense import checkpoint, data, evaluate
+
+# A small set generated with a seed the checkpoint never saw (other objects and deformations).
+EVAL_DATA = data.DataConfig(
+    train_objects=1,
+    novel_objects=1,
+    flat_per_object=3,
+    mild_per_object=1,
+    train_per_object=1,
+    test_per_object=3,
+    num_points=512,
+    seed=2024,
+)
+# The committed model must beat the xyz baseline by this margin (share within 5% of the diagonal)
+# on near-flat states in random in-plane rotations, seen through partial noisy views. On full 3D
+# deformations it does NOT beat the baseline (docs/dense.md): that is where the model is starved.
+MIN_MARGIN = 0.05
+
+
+@pytest.fixture(scope="module")
+def model():
+    return dense.load_model()
+
+
+@pytest.fixture(scope="module")
+def eval_set(tmp_path_factory):
+    return data.load_dataset(EVAL_DATA, tmp_path_factory.mktemp("dense_api") / "d", progress=False)
+
+
+def test_committed_checkpoint_beats_xyz_baseline(model, eval_set):
+    flat = {"test_seen": eval_set["flat"], "test_novel": eval_set["test_novel"]}
+    r = evaluate.evaluate_methods({"xyz": "xyz", "model": model}, flat, progress=False)
+    assert r["model"]["seen"]["points"] > 100
+    assert r["model"]["seen"]["within"] > r["xyz"]["seen"]["within"] + MIN_MARGIN
+
+
+def test_embed_match_track_transfer(model, eval_set):
+    s = eval_set["test_seen"]
+    pts, mask = s["points"][0], s["mask"][0]
+    e = dense.embed(model, pts, mask)
+    assert e.shape == (512, 64)
+    np.testing.assert_allclose(np.linalg.norm(e[mask], axis=1), 1.0, atol=1e-4)
+    assert np.all(e[~mask] == 0)
+    cloud = pts[mask]
+    idx, score = dense.match(dense.embed(model, cloud)[:5], cloud, dense.embed(model, cloud))
+    assert idx.shape == (5,) and np.all(score <= 1.0 + 1e-5)
+    kp = np.array([0, 10, 20])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", dense.LowConfidenceWarning)
+        positions, confidence = dense.track_keypoints(model, cloud, kp, cloud)
+    np.testing.assert_allclose(positions, cloud[kp], atol=1e-6)  # same cloud: the points themselves
+    assert confidence.shape == (3,) and np.all(confidence > 0.99)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", dense.LowConfidenceWarning)
+        res = dense.transfer_keypoints(model, cloud, cloud[kp] + 1e-4, s["points"][1][s["mask"][1]])
+    assert res.positions.shape == (3, 3) and res.confidence.shape == (3,) and res.low_confidence.shape == (3,)
+
+
+def test_low_confidence_is_reported(model):
+    cloud = np.random.default_rng(0).uniform(-0.2, 0.2, size=(300, 3)).astype(np.float32)
+    with pytest.warns(dense.LowConfidenceWarning):
+        res = dense.track_keypoints(model, cloud, [0, 1], cloud, threshold=1.01)
+    assert res.low_confidence.all() and res.any_low_confidence
+
+
+def test_large_cloud_subset_path(model):
+    cloud = np.random.default_rng(1).uniform(-0.2, 0.2, size=(700, 3)).astype(np.float32)
+    e = dense.embed(model, cloud, max_points=256)
+    assert e.shape == (700, 64)
+    np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-4)
+
+
+def test_corrupt_checkpoints_raise(tmp_path):
+    src = checkpoint.DEFAULT_CHECKPOINT
+    bad = tmp_path / "bad"
+    shutil.copytree(src, bad)
+    with open(bad / checkpoint.PARAMS_FILE, "r+b") as f:
+        f.seek(200)
+        f.write(b"\x00\x01\x02\x03")
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
+        dense.load_model(bad)
+    with pytest.raises(checkpoint.CheckpointError, match="does not exist"):
+        dense.load_model(tmp_path / "nowhere")
+    shape = tmp_path / "shape"
+    shutil.copytree(src, shape)
+    meta = json.loads((shape / checkpoint.META_FILE).read_text())
+    meta["network"]["embed_dim"] = 32
+    (shape / checkpoint.META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(checkpoint.CheckpointError, match="shape"):
+        dense.load_model(shape)
+    (shape / checkpoint.META_FILE).write_text("{not json")
+    with pytest.raises(checkpoint.CheckpointError, match="JSON"):
+        dense.load_model(shape)
+    (shape / checkpoint.META_FILE).unlink()
+    with pytest.raises(checkpoint.CheckpointError, match="missing"):
+        dense.load_model(shape)
