@@ -38,9 +38,11 @@ def test_mjcf_joints_follow_published_limits():
     assert model.njnt == 7 and model.nq == 7
     np.testing.assert_allclose(model.jnt_range[:, 0], arm.PANDA_JOINT_LOWER, atol=1e-6)
     np.testing.assert_allclose(model.jnt_range[:, 1], arm.PANDA_JOINT_UPPER, atol=1e-6)
-    assert set(model.geom_type[1:]) <= {mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_BOX}
+    allowed = {int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_BOX)}
+    assert {int(t) for t in model.geom_type[1:]} <= allowed  # geom 0: the base cylinder
 
 
+@pytest.mark.slow
 def test_mjx_kinematics_match_dh_chain():
     q = _configurations(6)
     mjx_pose = np.asarray(jax.jit(lambda x: arm.forward_kinematics(x, "mjx"))(q))
@@ -73,8 +75,13 @@ def test_batched_ik_reaches_reachable_and_flags_unreachable(targets):
 
 
 def test_reachability_cost_is_low_when_reachable_and_differentiable(targets):
-    cost, grad = jax.jit(jax.value_and_grad(lambda x: jnp.sum(arm.reachability_cost(x, BASE))))(targets)
-    per_pose = np.asarray(jax.jit(arm.reachability_cost)(targets, BASE)).reshape(-1)
+    def total(x):
+        per_pose = arm.reachability_cost(x, BASE)
+        return jnp.sum(per_pose), per_pose
+
+    value_and_grad = jax.jit(jax.value_and_grad(total, has_aux=True))  # one compile for all calls
+    (cost, per_pose), grad = value_and_grad(targets)
+    per_pose = np.asarray(per_pose).reshape(-1)
     assert per_pose.shape == (6,) and np.isfinite(float(cost))
     assert np.sort(per_pose[:4])[2] < 1e-2  # reached poses cost ~0
     assert per_pose[4:].min() > 1e3  # 2 m out of reach: (2 m / 1 cm)^2 scale
@@ -85,11 +92,8 @@ def test_reachability_cost_is_low_when_reachable_and_differentiable(targets):
     e = np.zeros((6, 7), np.float32)
     e[i, 0] = COST_FD_STEP
     e = e.reshape(targets.shape)
-    fd = (per_pose_at(targets + e)[i] - per_pose_at(targets - e)[i]) / (2 * COST_FD_STEP)
-    np.testing.assert_allclose(grad[i, 0], fd, rtol=COST_GRAD_RTOL)
+    plus = np.asarray(value_and_grad(targets + e)[0][1]).reshape(-1)[i]
+    minus = np.asarray(value_and_grad(targets - e)[0][1]).reshape(-1)[i]
+    np.testing.assert_allclose(grad[i, 0], (plus - minus) / (2 * COST_FD_STEP), rtol=COST_GRAD_RTOL)
     # pulling the far pose back towards the base lowers the cost
     assert grad[i, 0] > 0
-
-
-def per_pose_at(poses):
-    return np.asarray(jax.jit(arm.reachability_cost)(poses, BASE)).reshape(-1)

@@ -54,10 +54,11 @@ def _roll(step, model, data, num_steps=NUM_STEPS):
     return jax.lax.scan(body, data, None, length=num_steps)[1]
 
 
+@pytest.mark.slow
 def test_adapter_equals_mjx_step_and_differentiates(model_and_data):
     model, data = model_and_data
     stock = jax.jit(lambda d: _roll(mjx.step, model, d))(data)
-    ours = jax.jit(lambda d: _roll(mjx_solver.step, model, d))(data)
+    ours = jax.jit(lambda d: _roll(lambda m, x: mjx_solver.step(m, x, early_exit=True), model, d))(data)
     assert np.asarray(ours)[-1, 2] < 0.0095  # it did push into the ground: the solver ran
     np.testing.assert_allclose(np.asarray(ours), np.asarray(stock), atol=STEP_ATOL)
 

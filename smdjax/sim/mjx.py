@@ -28,8 +28,9 @@ models were before flex existed:
 
 Reverse mode: every substep runs :func:`smdjax.sim.mjx_solver.step` (fixed solver iteration
 count instead of MJX's ``while_loop``) inside ``jax.checkpoint``; substeps and frames are
-``lax.scan`` loops, worlds are ``vmap``-ed, and the whole rollout is jitted once per
-``(scene, num_worlds, num_frames)``. Only ``(qpos, qvel, qacc_warmstart)`` is carried between
+``lax.scan`` loops, worlds are ``vmap``-ed, and the whole rollout is one module-level ``jax.jit``
+keyed on the model's structure and the shapes (rollouts of scenes of equal structure share one
+compilation). Only ``(qpos, qvel, qacc_warmstart)`` is carried between
 substeps, so reverse-mode memory is ``O(F * substeps * P)``, not the full MJX ``Data``.
 
 Limits: :data:`MAX_PARTICLES` particles and :data:`MAX_CONTACT_PAIRS` candidate contact pairs per
@@ -56,8 +57,8 @@ from .base import SceneSpec, SimState, SimulationError
 MAX_PARTICLES = 256
 #: Most candidate contact pairs (MJX has no broadphase: every allowed pair is evaluated).
 MAX_CONTACT_PAIRS = 4096
-#: Seam tendon stiffness relative to ``cloth.stretch_stiffness``.
-SEAM_STIFFNESS_FACTOR = 5.0
+#: Seam tendon stiffness relative to ``cloth.stretch_stiffness`` (as the Newton backend).
+SEAM_STIFFNESS_FACTOR = 4.0
 #: Damping of the grasp spring as a fraction of critical damping ``2 sqrt(k m)`` (as the Newton backend).
 GRASP_DAMPING_RATIO = 1.0
 #: Contact time constant at least this many substeps, and damping ratio at least this (stability).
@@ -89,6 +90,8 @@ class MjxOptions:
       integrator: ``"Euler"`` or ``"implicitfast"`` (MJCF spelling).
       max_particles, max_contact_pairs: the size limits (see module docstring).
       checkpoint: wrap each substep in ``jax.checkpoint`` (reverse-mode memory O(F * substeps)).
+      solver_early_exit: keep MJX's solver tolerance test (see :func:`smdjax.sim.mjx_solver.solve`;
+        off by default so gradients match finite differences).
     """
 
     solver: str = "newton"
@@ -100,6 +103,7 @@ class MjxOptions:
     max_particles: int = MAX_PARTICLES
     max_contact_pairs: int = MAX_CONTACT_PAIRS
     checkpoint: bool = True
+    solver_early_exit: bool = False
 
 
 # ---------------------------------------------------------------------------------------------
@@ -291,6 +295,7 @@ class _Statics:
     grasp_stiffness: float
     grasp_damping: tuple[float, ...]
     checkpoint: bool
+    solver_early_exit: bool
 
 
 def _world_rollout(statics: _Statics, model, data0, rest, q, qd, rigid_poses, grasp_targets):
@@ -320,7 +325,7 @@ def _world_rollout(statics: _Statics, model, data0, rest, q, qd, rigid_poses, gr
             mocap_quat=_xyzw_to_wxyz(pose[None, 3:]),
             qfrc_applied=qfrc,
         )
-        d = mjx_solver.step(model, d)
+        d = mjx_solver.step(model, d, statics.solver_early_exit)
         return _Carry(d.qpos, d.qvel, d.qacc_warmstart), None
 
     if statics.checkpoint:
@@ -399,6 +404,7 @@ class MjxRollout:
             grasp_stiffness=float(scene.grasp_stiffness),
             grasp_damping=tuple(float(c) for c in damping),
             checkpoint=bool(options.checkpoint),
+            solver_early_exit=bool(options.solver_early_exit),
         )
 
     def initial_state(self) -> SimState:
@@ -474,10 +480,12 @@ def make_backend(**options) -> MjxBackend:
 # ---------------------------------------------------------------------------------------------
 # Small backend-neutral scenes (tests, cross-backend check, benchmarks)
 # ---------------------------------------------------------------------------------------------
-#: Pusher box of :func:`patch_scene`: offset beyond the patch edge [m], half extents [m], and the
-#: initial gap between the box face and the sphere [m].
+#: Pusher of :func:`patch_scene`: a vertical capsule beyond the patch edge (offset [m], radius [m],
+#: half height [m]) and the initial gap between it and the sphere [m]. A capsule, not a box: the
+#: sphere-box collision (MJX's convex path) roughly doubles compile time of the gradient on CPU.
 PUSHER_OFFSET = 0.05
-PUSHER_HALF_EXTENTS = (0.01, 0.02, 0.02)
+PUSHER_RADIUS = 0.01
+PUSHER_HALF_HEIGHT = 0.015
 PUSHER_GAP = 0.005
 
 
@@ -501,7 +509,7 @@ def patch_scene(
       num_loose: loose spheres on a line above the patch (0 for none).
       substeps, frame_dt: integration settings [-], [s].
       grasp_corner: hold particle 0 (else an empty grasp set).
-      pusher: add a box to the tool at body-frame ``x = size/2 + PUSHER_OFFSET`` and one loose sphere
+      pusher: add a vertical capsule to the tool at body-frame ``x = size/2 + PUSHER_OFFSET`` and one loose sphere
         (``loose_radius``) just beyond it in +x, dropped from ``height + 0.02`` (the "rigid body
         dropped and pushed" of the cross-backend check; it comes after any ``num_loose`` spheres).
 
@@ -534,19 +542,18 @@ def patch_scene(
         ],
         axis=-1,
     ).reshape(-1, 3)
-    boxes = np.zeros((0, 10))
     loose_radius = 0.01
     if pusher:
-        box_x = half + PUSHER_OFFSET
-        boxes = np.array([[box_x, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, *PUSHER_HALF_EXTENTS]])
-        sphere_x = box_x + PUSHER_HALF_EXTENTS[0] + loose_radius + PUSHER_GAP
+        px, pr, ph = half + PUSHER_OFFSET, PUSHER_RADIUS, PUSHER_HALF_HEIGHT
+        capsule = np.concatenate([capsule, [[px, 0.0, -ph, px, 0.0, ph, pr]]], axis=0)
+        sphere_x = px + pr + loose_radius + PUSHER_GAP
         loose = np.concatenate([loose, [[sphere_x, 0.0, height + 0.02]]], axis=0)
     return SceneSpec(
         cloth=ClothSpec(vertices=vertices, faces=np.asarray(faces, np.int32).reshape(-1, 3)),
         loose_radius=loose_radius,
         rigid=RigidSpec(
             capsules=capsule,
-            boxes=boxes,
+            boxes=np.zeros((0, 10)),
             surface_points=surface,
             mesh_vertices=surface,
             mesh_faces=np.zeros((0, 3), np.int32),

@@ -5,10 +5,11 @@ which ``jax.grad`` cannot differentiate. The usual workaround, ``opt.iterations 
 physics and exploding gradients (measured here: gradient norm ~6e7 after 50 steps). This module
 re-assembles MJX's own pieces (the solver's line search, constraint and gradient updates, and the
 forward/integrator stages of ``mujoco.mjx._src.forward``) with the outer solver loop replaced by a
-fixed-length ``jax.lax.scan`` of ``m.opt.iterations`` iterations. Once the stock convergence test
-fires, the remaining iterations are no-ops (``lax.cond``), exactly as MJX's own scan-based line
-search does, so the forward result equals ``mjx.step`` whenever that converges within
-``m.opt.iterations``.
+fixed-length ``jax.lax.scan`` of ``m.opt.iterations`` iterations. With ``early_exit=True`` the
+stock convergence test turns the remaining iterations into no-ops (``lax.cond``), as MJX's own
+scan-based line search does, and the forward result equals ``mjx.step`` whenever that converges
+within ``m.opt.iterations``; by default every iteration runs (smooth in the inputs, see
+:func:`solve`).
 
 Nothing is patched: :func:`step` and :func:`forward` are new functions; ``mjx.step`` is untouched.
 The private names used are checked by :func:`check_supported`, which runs when a caller asks for
@@ -51,9 +52,7 @@ def check_supported() -> None:
     :data:`SUPPORTED_MUJOCO_VERSIONS` and that every private name used here exists.
     """
     mjx_version, mujoco_version = _versions()
-    if not mjx_version.startswith(SUPPORTED_MJX_VERSIONS) or not mujoco_version.startswith(
-        SUPPORTED_MUJOCO_VERSIONS
-    ):
+    if not mjx_version.startswith(SUPPORTED_MJX_VERSIONS) or not mujoco_version.startswith(SUPPORTED_MUJOCO_VERSIONS):
         raise RuntimeError(
             f"smdjax.sim.mjx_solver was written against mujoco-mjx {SUPPORTED_MJX_VERSIONS} / mujoco "
             f"{SUPPORTED_MUJOCO_VERSIONS}; found mujoco-mjx {mjx_version}, mujoco {mujoco_version}. "
@@ -65,9 +64,7 @@ def check_supported() -> None:
     from mujoco.mjx._src import solver as mjx_solver
 
     modules = {"solver": mjx_solver, "forward": mjx_forward, "sensor": mjx_sensor}
-    missing = [
-        f"{k}.{n}" for k, names in _REQUIRED_PRIVATE.items() for n in names if not hasattr(modules[k], n)
-    ]
+    missing = [f"{k}.{n}" for k, names in _REQUIRED_PRIVATE.items() for n in names if not hasattr(modules[k], n)]
     if missing:
         raise RuntimeError(f"mujoco-mjx {mjx_version} lacks private names used by smdjax: {missing}")
 
@@ -84,12 +81,16 @@ def _fixed_while(cond_fun, body_fun, init_val, max_iter: int):
     return val
 
 
-def solve(m, d):
+def solve(m, d, early_exit: bool = False):
     """Constraint forces by MJX's Newton/CG solver with a fixed iteration budget.
 
     Same algorithm as ``mujoco.mjx._src.solver.solve`` (warm start, line search, Newton or
-    Polak-Ribiere CG updates, tolerance test), but the outer loop is a ``lax.scan`` of
-    ``m.opt.iterations`` steps so reverse-mode AD works.
+    Polak-Ribiere CG updates), but the outer loop is a ``lax.scan`` of ``m.opt.iterations`` steps
+    so reverse-mode AD works. ``early_exit=True`` keeps MJX's tolerance test (later iterations
+    become no-ops, the result equals ``mjx.step``); ``False`` (default) always runs every
+    iteration, which keeps the result a smooth function of the inputs: with the tolerance test the
+    iteration count jumps between nearby inputs and gradients disagree with finite differences
+    by a few percent.
     """
     import mujoco
     from mujoco.mjx._src import math as mjx_math
@@ -97,6 +98,8 @@ def solve(m, d):
     from mujoco.mjx._src.types import DisableBit, SolverType
 
     def cond(ctx):
+        if not early_exit:
+            return jnp.asarray(True)
         improvement = S._rescale(m, d, ctx.prev_cost - ctx.cost)
         gradient = S._rescale(m, d, mjx_math.norm(ctx.grad))
         done = ctx.solver_niter >= m.opt.iterations
@@ -126,12 +129,10 @@ def solve(m, d):
 
     ctx = S.Context.create(m, d)
     ctx = _fixed_while(cond, body, ctx, int(m.opt.iterations))
-    return d.tree_replace(
-        {"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc, "_impl.efc_force": ctx.efc_force}
-    )
+    return d.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc, "_impl.efc_force": ctx.efc_force})
 
 
-def forward(m, d):
+def forward(m, d, early_exit: bool = False):
     """``mjx.forward`` (JAX implementation) with :func:`solve` as its constraint solver."""
     from mujoco.mjx._src import forward as F
     from mujoco.mjx._src import sensor
@@ -144,16 +145,16 @@ def forward(m, d):
     d = F.fwd_acceleration(m, d)
     if d._impl.efc_J.size == 0:
         return d.replace(qacc=d.qacc_smooth)
-    d = solve(m, d)
+    d = solve(m, d, early_exit)
     return sensor.sensor_acc(m, d)
 
 
-def step(m, d):
+def step(m, d, early_exit: bool = False):
     """``mjx.step`` (JAX implementation; Euler or implicitfast) with the fixed-iteration solver."""
     from mujoco.mjx._src import forward as F
     from mujoco.mjx._src.types import IntegratorType
 
-    d = forward(m, d)
+    d = forward(m, d, early_exit)
     if m.opt.integrator == IntegratorType.EULER:
         return F.euler(m, d)
     if m.opt.integrator == IntegratorType.IMPLICITFAST:
