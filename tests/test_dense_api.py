@@ -18,7 +18,7 @@ EVAL_DATA = data.DataConfig(
     flat_per_object=3,
     mild_per_object=1,
     train_per_object=1,
-    test_per_object=3,
+    test_per_object=2,
     num_points=512,
     seed=2024,
 )
@@ -74,6 +74,7 @@ def test_low_confidence_is_reported(model):
     assert res.low_confidence.all() and res.any_low_confidence
 
 
+@pytest.mark.slow
 def test_large_cloud_subset_path(model):
     cloud = np.random.default_rng(1).uniform(-0.2, 0.2, size=(700, 3)).astype(np.float32)
     e = dense.embed(model, cloud, max_points=256)

@@ -21,7 +21,7 @@ from smdjax.geometry import farthest_point_sampling as geometry_fps
 
 SEED = 0
 ATOL = 1e-5  # float32 arithmetic on unit-scale inputs
-PAD_ATOL = 1e-4  # padded vs unpadded network outputs (different reduction orders)
+PAD_ATOL = 1e-3  # padded vs unpadded outputs: reduction order and the float32 eigh of the frame
 # A two-level tiny network: compiles in seconds on the CI CPU.
 TWO_LEVEL = dataclasses.replace(
     TINY_CONFIG,
@@ -141,22 +141,24 @@ def test_layer_shapes_and_masks():
     b, n = 2, 40
     xyz = jnp.asarray(np.stack([_cloud(n, 7), _cloud(n, 8)]))
     mask = jnp.asarray(np.arange(n)[None, :] < np.array([[40], [25]]))
+    # Shapes by abstract evaluation (no compilation).
     mlp = SharedMLP(3, (5, 6), rngs=rngs)
-    assert mlp(xyz).shape == (b, n, 6)
-    sa = SetAbstraction(12, 0.8, 5, 0, (8,), rngs=rngs)
-    centers, feats, cmask = sa(xyz, None, mask)
+    assert nnx.eval_shape(lambda: mlp(xyz)).shape == (b, n, 6)
+    sa = SetAbstraction(12, 0.8, 5, 3, (8,), rngs=rngs)
+    centers, feats, cmask = nnx.eval_shape(lambda: sa(xyz, xyz, mask))
     assert centers.shape == (b, 12, 3) and feats.shape == (b, 12, 8) and cmask.shape == (b, 12)
-    assert np.asarray(cmask).all()  # FPS only picks valid points
     sa2 = SetAbstraction(4, 1.5, 3, 8, (6,), rngs=rngs)
-    c2, f2, m2 = sa2(centers, feats, cmask)
-    assert f2.shape == (b, 4, 6)
+    c2, f2, m2 = nnx.eval_shape(lambda m, *a: m(*a), sa2, centers, feats, cmask)
+    assert c2.shape == (b, 4, 3) and f2.shape == (b, 4, 6) and m2.shape == (b, 4)
     fp = FeaturePropagation(6 + 8, (7,), rngs=rngs)
-    out = fp(centers, feats, cmask, c2, f2, m2)
-    assert out.shape == (b, 12, 7)
-    fp0 = FeaturePropagation(7 + 3, (4,), rngs=rngs)
-    out0 = np.asarray(fp0(xyz, xyz, mask, centers, out, cmask))
+    assert nnx.eval_shape(lambda m, *a: m(*a), fp, centers, feats, cmask, c2, f2, m2).shape == (b, 12, 7)
+    # Values: FPS centres are valid points; the finest level zeroes padding rows.
+    c_real, f_real, m_real = nnx.jit(lambda m, x, k: m(x, x, k))(sa, xyz, mask)
+    assert np.asarray(m_real).all()
+    fp0 = FeaturePropagation(8 + 3, (4,), rngs=rngs)
+    out0 = np.asarray(nnx.jit(lambda m, *a: m(*a))(fp0, xyz, xyz, mask, c_real, f_real, m_real))
     assert out0.shape == (b, n, 4)
-    assert np.all(out0[1, 25:] == 0)  # padding rows are zero
+    assert np.all(out0[1, 25:] == 0) and np.any(out0[1, :25] != 0)
 
 
 def test_network_unit_norm_padding_invariance():

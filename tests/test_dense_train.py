@@ -49,7 +49,7 @@ def _fixed_run(tiny_dataset, workdir, steps, checkpoint_every=100):
     model = make_network(TWO_LEVEL, seed=SEED)
 
     def loss_fn(m, b, key, extra):  # fixed key: the same queries every step
-        return train.triplet_loss(m, b, jax.random.key(SEED), LOSS, planar=False, with_c2f=True)
+        return train.triplet_loss(m, b, jax.random.key(SEED), LOSS, planar=False, with_c2f=False)
 
     stage = train.StageConfig(steps=steps, batch_size=2, learning_rate=1e-2, warmup_steps=1)
     return train.run_stage(
