@@ -7,8 +7,8 @@ Parts (each guarded: one that cannot run is reported with its reason and skipped
 * ``costs``: :func:`smdjax.costs.keypoint_cost` over ``--cost-batch`` keypoint sets (vmapped).
 * ``optim``: iterations of the lead's waypoint optimiser (:func:`smdjax.optim.gradient.make_stage_step`)
   through the MJX rollout of :func:`smdjax.sim.mjx.patch_scene`, ``--restarts`` worlds.
-* ``dense``: the dense network on a ``--points``-point cloud (``smdjax.dense.embed`` if it exists,
-  else the forward pass of ``smdjax.dense.network.make_network()``).
+* ``dense``: ``smdjax.dense.embed`` of the committed checkpoint on a ``--points``-point cloud (if the
+  package has no ``embed``, the forward pass of ``smdjax.dense.network.make_network()``).
 
 Every figure is the median of ``--repeats`` timed calls after a compile-and-warm-up call.
 """
@@ -94,35 +94,28 @@ def bench_optim(restarts: int, resolution: int, frames: int, iterations: int) ->
 
 
 def bench_dense(points: int, repeats: int) -> dict:
+    """``smdjax.dense.embed(load_model(), cloud)`` on one ``(points, 3)`` cloud (every point embedded)."""
     import smdjax.dense as dense
 
-    rng = np.random.default_rng(0)
-    cloud = jnp.asarray(rng.uniform(-0.2, 0.2, size=(1, points, 3)), jnp.float32)
-    if hasattr(dense, "embed"):
-        fn = jax.jit(lambda x: dense.embed(x))
-        used = "smdjax.dense.embed"
+    cloud = np.random.default_rng(0).uniform(-0.2, 0.2, size=(points, 3)).astype(np.float32)
+    if hasattr(dense, "embed") and hasattr(dense, "load_model"):
+        model = dense.load_model()
+        fn = lambda: dense.embed(model, cloud, max_points=None)
+        used = "smdjax.dense.embed(load_model(), cloud, max_points=None)"
     else:
         from flax import nnx
 
         from smdjax.dense.network import make_network
 
-        model = make_network()
-        graphdef, params = nnx.split(model)
-
-        @jax.jit
-        def fn(x):
-            return nnx.merge(graphdef, params)(x)
-
-        used = "smdjax.dense.network.make_network() forward (no smdjax.dense.embed yet)"
+        graphdef, params = nnx.split(make_network())
+        run = jax.jit(lambda x: nnx.merge(graphdef, params)(x))
+        fn = lambda: run(jnp.asarray(cloud)[None])
+        used = "smdjax.dense.network.make_network() forward (no smdjax.dense.embed)"
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(cloud))
+    jax.block_until_ready(fn())
     compile_s = time.perf_counter() - t0
-    return {
-        "points": points,
-        "used": used,
-        "compile_s": compile_s,
-        "embed_s": _median_time(lambda: fn(cloud), repeats),
-    }
+    embed_s = _median_time(fn, repeats)
+    return {"points": points, "used": used, "compile_s": compile_s, "embed_s": embed_s}
 
 
 def main(argv=None) -> int:
