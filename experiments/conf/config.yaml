@@ -25,7 +25,7 @@ optim:
   learning_rate: 0.05
   final_learning_rate: 0.005
   num_waypoints: 3
-  restarts: 4
+  restarts: 2             # worlds per rollout: smoothing samples of the gradient
   smoothing_std: 0.01
   w_pos: 1.0
   w_ori: 0.1

@@ -52,7 +52,7 @@ class OptimConfig:
     final_learning_rate: float = 0.005
     replan_steps: int = 10  # iterations of each warm-started re-plan of the closed loop
     num_waypoints: int = 3
-    restarts: int = 4  # worlds per rollout (smoothing samples)
+    restarts: int = 2  # worlds per rollout (smoothing samples)
     smoothing_std: float = 0.01  # [m] / [rad] std of the smoothing perturbations
     clip_norm: float = 1.0
     w_pos: float = 1.0

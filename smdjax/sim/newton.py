@@ -98,6 +98,13 @@ def _build_model(scene: SceneSpec, num_worlds: int, device: str) -> newton.Model
     if scene.loose_particles.shape[0] == 0:
         # Particle-particle contact is only needed for loose pieces; Newton warns it corrupts gradients.
         model.particle_grid = None
+    else:
+        # Newton's default particle-particle contact (ke=1e3, kd=1e2) explodes with gram-scale pieces;
+        # use the scene's contact model, which is matched to the particle mass.
+        model.particle_ke = scene.contact_stiffness
+        model.particle_kd = scene.contact_damping
+        model.particle_kf = scene.friction_stiffness
+        model.particle_mu = scene.friction
     return model
 
 
