@@ -37,14 +37,7 @@ def test_build_reproducible_and_randomised(name):
     assert task.default_config()["seed"] == 0
 
 
-PEANUTS_BACKEND = pytest.mark.xfail(
-    reason="loose particles switch on Newton's particle-particle contact, whose default stiffness and "
-    "damping (ke=1e3, kd=1e2) explode at these masses until the backend sets them from the scene",
-    strict=False,
-)
-
-
-@pytest.mark.parametrize("name", ["hanger", "book", pytest.param("peanuts", marks=PEANUTS_BACKEND)])
+@pytest.mark.parametrize("name", ["hanger", "book", "peanuts"])
 def test_steps_without_blowing_up(name):
     from smdjax.sim import get_backend
     from smdjax.sim.newton import check_health
