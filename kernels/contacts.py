@@ -104,6 +104,31 @@ def body_pose_at(poses: wp.array[wp.transform], world: int, frames_plus_one: int
     return poses[base], poses[base + 1], interpolate_transform(poses[base], poses[base + 1], alpha)
 
 
+@wp.func
+def add_rigid_contact(
+    particle_f: wp.array[wp.vec3],
+    tid: int,
+    penetration: float,
+    n_body: wp.vec3,
+    x_body: wp.vec3,
+    v: wp.vec3,
+    pose_a: wp.transform,
+    pose_b: wp.transform,
+    pose: wp.transform,
+    frame_dt: float,
+    ke: float,
+    kd: float,
+    mu: float,
+    kf: float,
+):
+    """Add the penalty force of a particle penetrating the kinematic body (body-frame normal n_body)."""
+    if penetration > 0.0:
+        # velocity of the body point under the particle, from the frame's pose change
+        body_vel = (wp.transform_point(pose_b, x_body) - wp.transform_point(pose_a, x_body)) / frame_dt
+        normal = wp.quat_rotate(wp.transform_get_rotation(pose), n_body)
+        wp.atomic_add(particle_f, tid, penalty_force(penetration, normal, v - body_vel, ke, kd, mu, kf))
+
+
 @wp.kernel
 def ground_contact(
     particle_q: wp.array[wp.vec3],
@@ -153,12 +178,22 @@ def capsule_contact(
     a = wp.vec3(capsules[c, 0], capsules[c, 1], capsules[c, 2])
     b = wp.vec3(capsules[c, 3], capsules[c, 4], capsules[c, 5])
     dist, n_body = capsule_distance(x_body, a, b, capsules[c, 6])
-    pen = particle_radius[tid] - dist
-    if pen > 0.0:
-        # velocity of the body point under the particle, from the frame's pose change
-        body_vel = (wp.transform_point(pose_b, x_body) - wp.transform_point(pose_a, x_body)) / frame_dt
-        normal = wp.quat_rotate(wp.transform_get_rotation(pose), n_body)
-        wp.atomic_add(particle_f, tid, penalty_force(pen, normal, particle_qd[tid] - body_vel, ke, kd, mu, kf))
+    add_rigid_contact(
+        particle_f,
+        tid,
+        particle_radius[tid] - dist,
+        n_body,
+        x_body,
+        particle_qd[tid],
+        pose_a,
+        pose_b,
+        pose,
+        frame_dt,
+        ke,
+        kd,
+        mu,
+        kf,
+    )
 
 
 @wp.kernel
@@ -189,11 +224,22 @@ def box_contact(
     q = wp.quat(boxes[k, 3], boxes[k, 4], boxes[k, 5], boxes[k, 6])
     half = wp.vec3(boxes[k, 7], boxes[k, 8], boxes[k, 9])
     dist, n_body = box_distance(x_body, center, q, half)
-    pen = particle_radius[tid] - dist
-    if pen > 0.0:
-        body_vel = (wp.transform_point(pose_b, x_body) - wp.transform_point(pose_a, x_body)) / frame_dt
-        normal = wp.quat_rotate(wp.transform_get_rotation(pose), n_body)
-        wp.atomic_add(particle_f, tid, penalty_force(pen, normal, particle_qd[tid] - body_vel, ke, kd, mu, kf))
+    add_rigid_contact(
+        particle_f,
+        tid,
+        particle_radius[tid] - dist,
+        n_body,
+        x_body,
+        particle_qd[tid],
+        pose_a,
+        pose_b,
+        pose,
+        frame_dt,
+        ke,
+        kd,
+        mu,
+        kf,
+    )
 
 
 @wp.kernel
