@@ -68,3 +68,20 @@ def test_episode_smoke_runs_all_stages():
     for key in ("success", "final_c_pos_m", "final_c_ori_deg", "iterations", "wall_time_s"):
         assert key in s
     assert np.isfinite(s["final_c_pos_m"]) and s["iterations"] == 2
+
+
+def test_user_meshes_by_path(tmp_path):
+    import trimesh
+
+    stick = trimesh.creation.box(extents=(0.5, 0.2, 0.02))
+    stick.apply_translation((0.2, 0.0, 0.0))  # grip at the origin, +x into the bag
+    path = tmp_path / "stick.stl"
+    stick.export(path)
+    inst = get_task("racket").build(dict(TINY, rigid_mesh=str(path)), 0)
+    assert np.ptp(inst.scene.rigid.surface_points[:, 0]) == pytest.approx(0.5, abs=0.02)
+    assert inst.params["bag_length"] == pytest.approx(0.5 + TINY.get("bag_margin_length", 0.12), abs=0.02)
+    sheet = trimesh.creation.box(extents=(0.6, 0.4, 0.002))
+    cloth_path = tmp_path / "sheet.obj"
+    sheet.export(cloth_path)
+    with pytest.raises(ValueError, match="no region"):
+        get_task("racket").build(dict(TINY, deformable_mesh=str(cloth_path)), 0)

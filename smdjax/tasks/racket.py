@@ -11,17 +11,15 @@ bag and geometrically aligned with it; thresholds are in the task config (``succ
 from __future__ import annotations
 
 import copy
-import json
 
 import jax.numpy as jnp
 import numpy as np
 
 from .. import geometry
-from ..scenes import data_path
 from ..scenes.cloth import make_pocket
 from ..scenes.racket import make_racket, racket_axis_points, sample_racket
 from ..sim.base import ClothSpec, SceneSpec
-from . import register
+from . import common, register
 from .base import Demonstration, SuccessReport, TaskInstance
 
 DEFAULT_CONFIG = {
@@ -66,29 +64,6 @@ DEFAULT_CONFIG = {
 }
 
 
-def _merge(base: dict, override: dict | None) -> dict:
-    out = copy.deepcopy(base)
-    for k, v in (override or {}).items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = v
-    return out
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([0.0, 0.0, np.sin(0.5 * yaw), np.cos(0.5 * yaw)])
-
-
-def load_stages(task: str) -> list:
-    """The task's stage list from ``scenes/stages/<task>.json`` (empty if not written yet)."""
-    path = data_path("stages", f"{task}.json")
-    if not path.is_file():
-        return []
-    data = json.loads(path.read_text())
-    return list(data.get("stages", []))
-
-
 @register("racket")
 class RacketTask:
     name = "racket"
@@ -98,33 +73,43 @@ class RacketTask:
 
     # ------------------------------------------------------------------ scene
     def build(self, config: dict | None, seed: int | None = None) -> TaskInstance:
-        cfg = _merge(DEFAULT_CONFIG, config)
+        cfg = common.merge_config(DEFAULT_CONFIG, config)
         seed = int(cfg["seed"] if seed is None else seed)
         rng = np.random.default_rng(seed)
         phys = cfg["physics"]
         params = sample_racket(cfg["subtype"], rng, tuple(cfg["scale_range"]))
-        rigid = make_racket(params, seed=seed)
-        length = params.total_length + cfg["bag_margin_length"]
-        width = params.head_width + cfg["bag_margin_width"]
+        user_rigid, user_cloth = common.user_meshes(cfg, seed)
+        if user_rigid is not None:
+            # user object: body frame with +x the insertion direction, origin at the grip
+            rigid = user_rigid
+            surface = rigid.surface_points
+            rigid_length, rigid_width = float(np.ptp(surface[:, 0])), float(np.ptp(surface[:, 1]))
+            tip = float(surface[:, 0].max())
+        else:
+            rigid = make_racket(params, seed=seed)
+            rigid_length, rigid_width = params.total_length, params.head_width
+            tip = float(racket_axis_points(params)[1][0])
+        length = rigid_length + cfg["bag_margin_length"]
+        width = rigid_width + cfg["bag_margin_width"]
         cells_x = max(4, int(round(length / cfg["cell_size"])))
         cells_y = max(4, int(round(width / cfg["cell_size"])))
-        mesh = make_pocket(
+        mesh = user_cloth or make_pocket(
             length, width, cells_x, cells_y, layer_gap=cfg["bag_puff"], skeleton_shape=(5, 4), padded=True
         )
 
         yaw = np.deg2rad(rng.uniform(*cfg["bag_yaw_range_deg"]))
         offset = rng.uniform(-1, 1, 2) * cfg["bag_offset_range"]
-        bag_pose = np.concatenate([[offset[0], offset[1], 0.0], _yaw_quat(yaw)])
+        bag_pose = np.concatenate([[offset[0], offset[1], 0.0], common.yaw_quat(yaw)])
         rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
         vertices = np.asarray(geometry.transform_points(jnp.asarray(bag_pose), jnp.asarray(rest)))
 
+        common.require_regions(self.name, mesh, ["opening_top", "opening_bottom", "closed_end", "bottom", "top"])
         # racket starts in front of the opening, head towards the bag (racket +x = bag -x)
-        tip = racket_axis_points(params)[1][0]
         r_yaw = np.deg2rad(rng.uniform(*cfg["racket_yaw_range_deg"]))
         lateral = rng.uniform(-1, 1) * cfg["racket_offset_range"]
         start_local = np.array([length + cfg["racket_start_gap"] + tip, lateral, cfg["start_height"]])
         start_world = np.asarray(geometry.transform_points(jnp.asarray(bag_pose), jnp.asarray(start_local[None])))[0]
-        racket_pose = np.concatenate([start_world, _yaw_quat(yaw + np.pi + r_yaw)])
+        racket_pose = np.concatenate([start_world, common.yaw_quat(yaw + np.pi + r_yaw)])
 
         opening = mesh.regions["opening_top"]
         mid = len(opening) // 2
@@ -163,7 +148,7 @@ class RacketTask:
             deformable_template=mesh.template,
             regions=mesh.regions,
             rigid_initial_pose=racket_pose.astype(np.float32),
-            stages=load_stages(self.name),
+            stages=common.load_stages(self.name),
             extras={"config": cfg, "racket_params": params, "bag_pose": bag_pose, "tip": tip},
         )
 
@@ -190,7 +175,7 @@ class RacketTask:
         local = np.array([cfg["tip_clearance"] + tip, 0.0, cfg["insert_height"]])
         world = np.asarray(geometry.transform_points(jnp.asarray(bag_pose), jnp.asarray(local[None])))[0]
         yaw = 2.0 * np.arctan2(bag_pose[5], bag_pose[6])
-        return np.concatenate([world, _yaw_quat(yaw + np.pi)]).astype(np.float32)
+        return np.concatenate([world, common.yaw_quat(yaw + np.pi)]).astype(np.float32)
 
     def insertion_poses(self, instance: TaskInstance, start_pose: np.ndarray, num_frames: int) -> np.ndarray:
         """Scripted path ``(num_frames + 1, 7)``: align in front of the opening, then slide in."""
@@ -255,7 +240,7 @@ class RacketTask:
         x /= max(np.linalg.norm(x), 1e-9)
         y = np.cross(normal, x)
         rot = np.stack([x, y, normal], axis=1)
-        return np.concatenate([closed, _matrix_to_quat(rot)]).astype(np.float32)
+        return np.concatenate([closed, common.matrix_to_quat_np(rot)]).astype(np.float32)
 
     def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
         """Racket fully inside (surface samples between the layers, within the bag's outline) and aligned."""
@@ -302,22 +287,3 @@ class RacketTask:
                 "face_angle_deg": float(face_angle),
             },
         )
-
-
-def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
-    """xyzw quaternion of a rotation matrix (numerically robust branch selection)."""
-    t = np.trace(m)
-    if t > 0:
-        s = 0.5 / np.sqrt(t + 1.0)
-        q = [(m[2, 1] - m[1, 2]) * s, (m[0, 2] - m[2, 0]) * s, (m[1, 0] - m[0, 1]) * s, 0.25 / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[i] = 0.25 * s
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-        q[3] = (m[k, j] - m[j, k]) / s
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
