@@ -225,7 +225,7 @@ def principal_frame(vertices: np.ndarray, faces: np.ndarray | None = None) -> tu
     return centre, axes
 
 
-def _matrix_to_quat(m: np.ndarray) -> np.ndarray:
+def matrix_to_quat_np(m: np.ndarray) -> np.ndarray:
     """xyzw quaternion of a rotation matrix ``(3, 3)``."""
     tr = np.trace(m)
     if tr > 0:
@@ -279,7 +279,7 @@ def rigid_from_mesh(
     local = (dense - (centre - offset)) @ axes
     lo, hi = local[:, 0].min(), local[:, 0].max()
     edges = np.linspace(lo, hi, num_boxes + 1)
-    quat = _matrix_to_quat(axes)
+    quat = matrix_to_quat_np(axes)
     boxes = []
     for k in range(num_boxes):
         sel = (local[:, 0] >= edges[k]) & (local[:, 0] <= edges[k + 1])

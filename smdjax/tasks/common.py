@@ -18,6 +18,7 @@ import json
 
 import numpy as np
 
+from ..meshes import matrix_to_quat_np
 from ..scenes import data_path
 from ..scenes.cloth import ClothMesh
 from ..scenes.primitives import quat_mul, quat_rotate_np, sample_uniform, transform_points_np
@@ -80,24 +81,6 @@ def inverse(a: np.ndarray) -> np.ndarray:
 def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
     """``(3, 3)`` rotation matrix of an xyzw quaternion."""
     return np.stack([quat_rotate_np(q, e) for e in np.eye(3)], axis=1)
-
-
-def matrix_to_quat_np(m: np.ndarray) -> np.ndarray:
-    """xyzw quaternion of a rotation matrix ``(3, 3)``."""
-    tr = np.trace(m)
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
-        q[i] = 0.25 * s
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
 
 
 def smoothstep(n: int) -> np.ndarray:
