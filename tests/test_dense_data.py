@@ -32,7 +32,7 @@ def cache_dir(tmp_path_factory):
 def test_deformations_keep_vertex_count_and_move():
     rng = np.random.default_rng(0)
     mesh = data.make_object("bag", rng)
-    for level in ("flat", "mild", "full"):
+    for level in ("flat", "mild", "full", "task"):
         v = data.deform(mesh, np.random.default_rng(1), level)
         assert v.shape == mesh.vertices.shape and np.all(np.isfinite(v))
     r = data.random_rotation(rng)
@@ -87,3 +87,15 @@ def test_corrupt_and_stale_cache(tmp_path, cache_dir):
     other = data.DataConfig(**{**TINY.to_dict(), "seed": 6})
     with pytest.raises(data.CacheError, match="stale"):
         data.check_cache(other, cache_dir)
+
+
+def test_task_level_states_lie_on_the_table_and_use_task_cameras():
+    cfg = data.DataConfig(num_points=256, train_level="task", test_level="task", bag_puff_range=(0.01, 0.05))
+    for family in data.FAMILIES:
+        mesh = data.make_object(family, np.random.default_rng(3), bag_puff=cfg.bag_puff_range)
+        v = data.deform_task(mesh, np.random.default_rng(4))
+        assert v.shape == mesh.vertices.shape and abs(v[:, 2].min()) < 1e-9  # on the table
+        s = data.sample_state(mesh, np.random.default_rng(5), cfg, "task", test=True)
+        m = s["mask"]
+        assert m.sum() > 100 and np.all(s["points"][m][:, 2] > -0.02)
+        assert np.median(np.linalg.norm(s["points"][m] - s["true_points"][m], axis=-1)) < 0.01

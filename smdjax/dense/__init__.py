@@ -12,6 +12,8 @@ API used by the rest of smdjax::
     idx, score = match(query_emb, target_points, target_emb)
     positions, confidence = track_keypoints(model, demo_points, demo_kp_idx, current_points)
     positions, confidence = transfer_keypoints(model, src_points, src_kp_xyz, target_points)
+    tracker = KeypointTracker(model, ref_points, ref_kp_xyz)   # closed loop: embed the reference once
+    positions, confidence = tracker(current_points)
 
 The keypoint functions return a :class:`KeypointMatch` (it unpacks as ``positions, confidence``)
 that also holds ``low_confidence`` flags; a :class:`LowConfidenceWarning` is issued when any
@@ -24,6 +26,7 @@ from smdjax.dense.matching import (
     CYCLE_TOLERANCE,
     LOW_CONFIDENCE_THRESHOLD,
     KeypointMatch,
+    KeypointTracker,
     LowConfidenceWarning,
     embed,
     match,
@@ -37,6 +40,7 @@ __all__ = [
     "LOW_CONFIDENCE_THRESHOLD",
     "CheckpointError",
     "KeypointMatch",
+    "KeypointTracker",
     "LowConfidenceWarning",
     "NetworkConfig",
     "PointNet2",

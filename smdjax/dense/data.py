@@ -44,7 +44,7 @@ from smdjax.scenes import backpack as backpack_lib
 from smdjax.scenes import shirt as shirt_lib
 from smdjax.scenes.cloth import ClothMesh, make_pocket
 
-GENERATOR_VERSION = "smdjax.dense.data/1"
+GENERATOR_VERSION = "smdjax.dense.data/2"
 SPLITS = ("flat", "mild", "train", "test_seen", "test_novel")
 FAMILIES = ("bag", "shirt", "backpack")
 # Padded length of the skeleton arrays (largest family skeleton: the bag's 2 x 8 x 5 = 80).
@@ -77,6 +77,19 @@ class DataConfig:
       depth_noise_std: depth noise [m].
       mesh_spacing: grid spacing of the shirt/backpack meshes [m] (bags: about the same).
       seed: master seed.
+      train_level, test_level: deformation level of the ``train`` split and of the two test
+        splits: ``"full"`` (free 3D deformations in arbitrary poses, random cameras) or ``"task"``
+        (what the tasks produce: the object lying on the table, yawed within
+        ``task_yaw_range_deg``, lifted at the opening, pushed, bulged by an inserted object,
+        partly occluded, seen by the task cameras :func:`smdjax.observe.default_cameras`; see
+        :func:`deform_task`).
+      yaw_range_deg: half-range of the random rotation about z of the ``flat`` / ``mild`` states.
+      task_yaw_range_deg: half-range of the yaw of ``task`` states.
+      bag_puff_range: range of the rest gap between a bag's layers [m] (racket bag: 0.05).
+      camera_jitter: task cameras moved by up to this much [m] per axis in the training splits
+        (the test splits use the exact task cameras).
+      occluder_prob: chance of a random box (a stand-in for the rigid object / gripper) between
+        the cameras and a ``task`` state.
     """
 
     families: tuple[str, ...] = FAMILIES
@@ -93,6 +106,13 @@ class DataConfig:
     depth_noise_std: float = 0.002
     mesh_spacing: float = 0.035
     seed: int = 0
+    train_level: str = "full"
+    test_level: str = "full"
+    yaw_range_deg: float = 180.0
+    task_yaw_range_deg: float = 15.0
+    bag_puff_range: tuple[float, float] = (0.004, 0.004)
+    camera_jitter: float = 0.05
+    occluder_prob: float = 0.5
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -102,6 +122,8 @@ class DataConfig:
         d = dict(d)
         if "families" in d:
             d["families"] = tuple(d["families"])
+        if "bag_puff_range" in d:
+            d["bag_puff_range"] = tuple(float(x) for x in d["bag_puff_range"])
         return cls(**d)
 
     def key(self) -> str:
@@ -112,12 +134,21 @@ class DataConfig:
 # --------------------------------------------------------------------------------------------
 # Objects
 # --------------------------------------------------------------------------------------------
-def make_object(family: str, rng: np.random.Generator, spacing: float = 0.035) -> ClothMesh:
-    """Draw one object of ``family`` with random size parameters (canonical flat pose)."""
+def make_object(
+    family: str, rng: np.random.Generator, spacing: float = 0.035, bag_puff: tuple[float, float] = (0.004, 0.004)
+) -> ClothMesh:
+    """Draw one object of ``family`` with random size parameters (canonical flat pose).
+
+    Bags get a rest gap between their layers drawn from ``bag_puff`` [m] (a padded racket bag
+    keeps its top layer ~5 cm up).
+    """
     if family == "bag":
         length = rng.uniform(*BAG_RANGES["length"])
         width = rng.uniform(*BAG_RANGES["width"])
-        return make_pocket(length, width, max(2, round(length / spacing)), max(2, round(width / spacing)))
+        gap = float(rng.uniform(*bag_puff)) if bag_puff[1] > bag_puff[0] else float(bag_puff[0])
+        return make_pocket(
+            length, width, max(2, round(length / spacing)), max(2, round(width / spacing)), layer_gap=gap
+        )
     if family == "shirt":
         return shirt_lib.make_shirt(shirt_lib.sample_shirt_params(rng), spacing=spacing)
     if family == "backpack":
@@ -217,18 +248,20 @@ def open_mouth(v: np.ndarray, mesh: ClothMesh, rng: np.random.Generator) -> np.n
     return out
 
 
-def deform(mesh: ClothMesh, rng: np.random.Generator, level: str) -> np.ndarray:
+def deform(mesh: ClothMesh, rng: np.random.Generator, level: str, yaw_range_deg: float = 180.0) -> np.ndarray:
     """A random deformed state ``(V, 3)`` [m] of ``mesh`` (object centred at the origin).
 
-    ``level``: ``"flat"`` (near-flat canonical state, random rotation about z only), ``"mild"``
-    (small folds and bumps, tilt below ~25 deg) or ``"full"`` (composition of folds, rolls, lifts,
-    smooth fields and an opened mouth, then a uniformly random 3D rotation in 80% of the cases).
+    ``level``: ``"flat"`` (near-flat canonical state, random rotation about z within
+    ``yaw_range_deg``), ``"mild"`` (small folds and bumps, tilt below ~25 deg), ``"full"``
+    (composition of folds, rolls, lifts, smooth fields and an opened mouth, then a uniformly random
+    3D rotation in 80% of the cases) or ``"task"`` (:func:`deform_task`, in the object's own frame,
+    not centred).
     """
     v = mesh.vertices - mesh.vertices.mean(axis=0)
     size = np.ptp(v, axis=0).max()
     if level == "flat":
         v = smooth_displacement(v, rng, 0.004 * size, waves=3)
-        return v @ rotation_about(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi)).T
+        return v @ rotation_about(np.array([0, 0, 1.0]), _yaw(rng, yaw_range_deg)).T
     if level == "mild":
         if rng.random() < 0.5:
             v = open_mouth(v, mesh, rng)
@@ -236,7 +269,9 @@ def deform(mesh: ClothMesh, rng: np.random.Generator, level: str) -> np.ndarray:
             v = lift(v, rng)
         v = smooth_displacement(v, rng, 0.02 * size, waves=4)
         tilt = rotation_about(np.append(rng.normal(size=2), 0.0), rng.uniform(0, 0.4))
-        return v @ (tilt @ rotation_about(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi))).T
+        return v @ (tilt @ rotation_about(np.array([0, 0, 1.0]), _yaw(rng, yaw_range_deg))).T
+    if level == "task":
+        return deform_task(mesh, rng)
     if level != "full":
         raise ValueError(f"unknown deformation level {level!r}")
     if rng.random() < 0.5:
@@ -252,6 +287,116 @@ def deform(mesh: ClothMesh, rng: np.random.Generator, level: str) -> np.ndarray:
     if rng.random() < 0.8:
         return v @ random_rotation(rng).T
     return v @ rotation_about(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi)).T
+
+
+def _yaw(rng: np.random.Generator, half_range_deg: float) -> float:
+    return float(rng.uniform(-1.0, 1.0) * np.deg2rad(half_range_deg))
+
+
+def _top_layer(mesh: ClothMesh) -> np.ndarray:
+    """``(V,)`` weight of the upper layer (template ``w`` = 1; stitched seams count half)."""
+    return np.clip(mesh.template[:, 2], 0.0, 1.0)
+
+
+def deform_task(mesh: ClothMesh, rng: np.random.Generator) -> np.ndarray:
+    """A state the tasks produce, ``(V, 3)`` [m] in the object's own frame (lying on the table).
+
+    The object lies as built (closed end at x = 0, opening towards +x, bottom layer at z = 0).
+    Composed at random, each with the given probability:
+
+    * lift of the opening (0.7): a grasp point on the upper layer near the opening (template
+      ``u`` > 0.8) raised by 0-18 cm with a Gaussian drape (sigma 10-35% of the object size) and
+      a pull of the lifted cloth towards the grasp point (robot A in racket / peanuts / book);
+    * bulge (0.4): the upper layer raised by 1-6 cm along a band from the opening inwards, as an
+      inserted racket / book / scoop does;
+    * push (0.4): a horizontal displacement of 2-8 cm with Gaussian falloff from a contact point,
+      cloth heaped up in front of it (a rigid object pushing the cloth);
+    * corner fold (0.15): a corner folded over by up to 120 deg;
+    * always: smooth bumps of 0.5-1.5% of the object size, then the whole object is kept on the
+      table (lowest point at z = 0).
+    """
+    v = mesh.vertices.astype(np.float64).copy()
+    rest = mesh.vertices
+    size = np.ptp(rest, axis=0).max()
+    top = _top_layer(mesh)
+    u = mesh.template[:, 0]
+    if rng.random() < 0.4:  # bulge of the upper layer (inserted object)
+        depth = rng.uniform(0.3, 1.0)
+        lateral = rng.uniform(-0.25, 0.25)
+        band = np.exp(-(((mesh.template[:, 1] - 0.5 - lateral) / rng.uniform(0.15, 0.35)) ** 2))
+        along = np.clip((u - (1.0 - depth)) / 0.15, 0.0, 1.0)
+        v[:, 2] += rng.uniform(0.01, 0.06) * top * band * along
+    if rng.random() < 0.15:  # corner fold
+        corner = rest[np.argmax(rest[:, :2] @ rng.normal(size=2))]
+        d = rng.normal(size=2)
+        d = d / np.linalg.norm(d)
+        direction = np.array([-d[1], d[0], 0.0])
+        normal = np.array([d[0], d[1], 0.0])
+        point = corner - normal * np.abs((corner - rest.mean(0)) @ normal) * rng.uniform(0.2, 0.5)
+        s = (v - point) @ normal * np.sign((corner - point) @ normal)
+        phi = rng.uniform(0.5, 2.1) * np.clip(s / (0.04 * size), 0.0, 1.0)
+        for i in np.flatnonzero(s > 0):
+            r = rotation_about(direction * np.sign((corner - point) @ normal), phi[i])
+            v[i] = point + r @ (v[i] - point)
+    if rng.random() < 0.4:  # push
+        c = rest[rng.integers(rest.shape[0])]
+        ang = rng.uniform(0, 2 * np.pi)
+        direction = np.array([np.cos(ang), np.sin(ang), 0.0])
+        w = np.exp(-((np.linalg.norm(rest[:, :2] - c[:2], axis=1) / (size * rng.uniform(0.15, 0.4))) ** 2))
+        amount = rng.uniform(0.02, 0.08)
+        v += amount * w[:, None] * direction
+        ahead = np.clip(((rest - c) @ direction) / (0.2 * size), 0.0, 1.0)
+        v[:, 2] += amount * 0.6 * w * ahead * np.abs(np.sin((rest - c) @ direction / (0.06 * size)))
+    if rng.random() < 0.7:  # lift at the opening
+        cand = np.flatnonzero((u > 0.8) & (top > 0.5))
+        cand = cand if cand.size else np.arange(rest.shape[0])
+        g = rest[cand[rng.integers(cand.size)]]
+        d = np.linalg.norm(rest - g, axis=1)
+        sigma = size * rng.uniform(0.1, 0.35)
+        w = np.exp(-((d / sigma) ** 2)) * np.where(top > 0.5, 1.0, rng.uniform(0.0, 0.5))
+        height = rng.uniform(0.0, 0.18)
+        v[:, 2] += height * w
+        v[:, :2] += (g[:2] - rest[:, :2]) * (0.3 * w * (1 - w))[:, None] * min(1.0, height / 0.06)
+    v = smooth_displacement(v, rng, rng.uniform(0.005, 0.015) * size, waves=4)
+    v[:, 2] -= v[:, 2].min()
+    return v
+
+
+def task_placement(rng: np.random.Generator, yaw_range_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation ``(3, 3)`` about z and offset ``(3,)`` [m] of an object's frame on the task table.
+
+    The tasks put the object's closed end at x in [-0.48, 0.03] (peanuts -0.45, racket / book /
+    hanger 0) with +-3 cm jitter and a yaw of +-8 deg; we draw x in [-0.5, 0.05], y in
+    [-0.05, 0.05] and the yaw within ``yaw_range_deg``.
+    """
+    rot = rotation_about(np.array([0, 0, 1.0]), _yaw(rng, yaw_range_deg))
+    offset = np.array([rng.uniform(-0.5, 0.05), rng.uniform(-0.05, 0.05), 0.0])
+    return rot, offset
+
+
+def task_cameras(rng: np.random.Generator | None, jitter: float) -> list:
+    """The task cameras (:func:`smdjax.observe.default_cameras`), positions jittered by ``jitter`` [m]."""
+    cams = list(obs_lib.default_cameras())
+    if rng is None or jitter <= 0:
+        return cams
+    return [
+        dataclasses.replace(c, position=tuple(np.asarray(c.position) + rng.uniform(-jitter, jitter, 3))) for c in cams
+    ]
+
+
+def random_occluder(vertices: np.ndarray, rng: np.random.Generator):
+    """A box mesh (a stand-in for the rigid object or a gripper) hovering above the object."""
+    lo, hi = vertices.min(0), vertices.max(0)
+    centre = np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1]), hi[2] + rng.uniform(0.02, 0.2)])
+    half = rng.uniform([0.01, 0.01, 0.005], [0.12, 0.06, 0.03])
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+    rot = rotation_about(np.array([0, 0, 1.0]), rng.uniform(0, np.pi))
+    verts = centre + (corners * half) @ rot.T
+    faces = np.array(
+        [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+         [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
+    )  # fmt: skip
+    return obs_lib.SceneMesh(verts, faces, obs_lib.RIGID_ID, "occluder")
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,15 +434,30 @@ def random_cameras(vertices: np.ndarray, rng, config: DataConfig, top_down: bool
     return cams
 
 
-def observe_state(mesh: ClothMesh, vertices: np.ndarray, rng, config: DataConfig, top_down: bool) -> dict:
+def observe_state(
+    mesh: ClothMesh,
+    vertices: np.ndarray,
+    rng,
+    config: DataConfig,
+    top_down: bool,
+    cameras: list | None = None,
+    occluders: tuple = (),
+) -> dict:
     """Observe ``mesh`` at ``vertices (V, 3)`` and label every point.
+
+    ``cameras``: the views (default: :func:`random_cameras`); ``occluders``: extra
+    :class:`smdjax.observe.SceneMesh` objects that hide parts of the object (only the object's
+    own points are kept).
 
     Returns a dict of one sample: ``points (N, 3) [m]``, ``mask (N,)``, ``template (N, 3)``,
     ``true_points (N, 3) [m]`` (noise-free), ``skeleton_index (MAX_SKELETON,)``,
     ``skeleton_valid (MAX_SKELETON,)``, ``diag () [m]`` (bounding-box diagonal of the deformed mesh).
     """
-    scene = [obs_lib.SceneMesh(vertices, mesh.faces, obs_lib.DEFORMABLE_ID, mesh.family)]
-    ob = obs_lib.observe(random_cameras(vertices, rng, config, top_down), scene, rng)
+    scene = [obs_lib.SceneMesh(vertices, mesh.faces, obs_lib.DEFORMABLE_ID, mesh.family), *occluders]
+    if cameras is None:
+        cameras = random_cameras(vertices, rng, config, top_down)
+    ob = obs_lib.observe(cameras, scene, rng)
+    ob = ob.select(ob.mesh_index == 0)
     n = config.num_points
     count = ob.num_points
     idx = rng.permutation(count)[:n]
@@ -339,13 +499,13 @@ def _object_list(config: DataConfig):
     for fi, family in enumerate(config.families):
         rng = np.random.default_rng([config.seed, 1000 + fi])
         for k in range(config.train_objects + config.novel_objects):
-            mesh = make_object(family, rng, config.mesh_spacing)
+            mesh = make_object(family, rng, config.mesh_spacing, config.bag_puff_range)
             objects.append((fi, k, k >= config.train_objects, mesh))
     return objects
 
 
 def _split_plan(config: DataConfig, split: str):
-    level = {"flat": "flat", "mild": "mild"}.get(split, "full")
+    level = {"flat": "flat", "mild": "mild", "train": config.train_level}.get(split, config.test_level)
     per = {
         "flat": config.flat_per_object,
         "mild": config.mild_per_object,
@@ -356,27 +516,70 @@ def _split_plan(config: DataConfig, split: str):
     return level, per, split == "test_novel"
 
 
-def generate_split(config: DataConfig, split: str, progress: bool = True) -> dict:
+def sample_state(mesh: ClothMesh, rng: np.random.Generator, config: DataConfig, level: str, test: bool) -> dict:
+    """Deform ``mesh`` at ``level`` and observe it (one sample of :func:`observe_state`).
+
+    ``task`` states are placed on the task table (:func:`task_placement`), partly hidden by a
+    random box with probability ``config.occluder_prob`` and seen by the task cameras (jittered
+    unless ``test``); the other levels are centred and seen by :func:`random_cameras`.
+    """
+    if level != "task":
+        verts = deform(mesh, rng, level, config.yaw_range_deg)
+        return observe_state(mesh, verts, rng, config, top_down=level == "flat")
+    rot, offset = task_placement(rng, config.task_yaw_range_deg)
+    verts = deform_task(mesh, rng) @ rot.T + offset
+    occluders = (random_occluder(verts, rng),) if rng.random() < config.occluder_prob else ()
+    cams = task_cameras(None if test else rng, config.camera_jitter)
+    return observe_state(mesh, verts, rng, config, top_down=False, cameras=cams, occluders=occluders)
+
+
+def _generate_one(args) -> dict:
+    config, split, gid, j = args
+    level, _, _ = _split_plan(config, split)
+    fi, _k, _, mesh = _object_list_cached(config)[gid]
+    rng = np.random.default_rng([config.seed, SPLITS.index(split), gid, j])
+    s = sample_state(mesh, rng, config, level, test=split.startswith("test"))
+    s.update(object_id=np.int32(gid), family_id=np.int32(fi), deformation_id=np.int32(j))
+    return s
+
+
+_OBJECTS: dict = {}
+
+
+def _object_list_cached(config: DataConfig):
+    key = config.key()
+    if key not in _OBJECTS:
+        _OBJECTS.clear()
+        _OBJECTS[key] = _object_list(config)
+    return _OBJECTS[key]
+
+
+def default_workers() -> int:
+    """``$SMDJAX_DENSE_WORKERS`` (default 1): processes generating samples in parallel."""
+    return max(1, int(os.environ.get("SMDJAX_DENSE_WORKERS", "1")))
+
+
+def generate_split(config: DataConfig, split: str, progress: bool = True, workers: int | None = None) -> dict:
     """Generate one split: a dict of stacked arrays (leading axis = sample).
 
     Keys: those of :func:`observe_state` plus ``object_id`` (global object index),
-    ``family_id`` and ``deformation_id``. Deterministic for ``(config, split)``.
+    ``family_id`` and ``deformation_id``. Deterministic for ``(config, split)`` whatever the
+    number of ``workers`` (every sample has its own seed).
     """
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; known: {SPLITS}")
-    level, per, novel = _split_plan(config, split)
-    objects = [(i, o) for i, o in enumerate(_object_list(config)) if o[2] == novel]
-    samples = []
-    total = len(objects) * per
-    with tqdm(total=total, desc=f"dense data {split}", disable=not progress, leave=False) as bar:
-        for gid, (fi, _k, _, mesh) in objects:
-            for j in range(per):
-                rng = np.random.default_rng([config.seed, SPLITS.index(split), gid, j])
-                verts = deform(mesh, rng, level)
-                s = observe_state(mesh, verts, rng, config, top_down=level == "flat")
-                s.update(object_id=np.int32(gid), family_id=np.int32(fi), deformation_id=np.int32(j))
-                samples.append(s)
-                bar.update()
+    _, per, novel = _split_plan(config, split)
+    objects = [i for i, o in enumerate(_object_list_cached(config)) if o[2] == novel]
+    jobs = [(config, split, gid, j) for gid in objects for j in range(per)]
+    workers = default_workers() if workers is None else workers
+    bar = dict(total=len(jobs), desc=f"dense data {split}", disable=not progress, leave=False)
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            samples = list(tqdm(pool.imap(_generate_one, jobs, chunksize=8), **bar))
+    else:
+        samples = [_generate_one(job) for job in tqdm(jobs, **bar)]
     return {key: np.stack([s[key] for s in samples]) for key in samples[0]}
 
 

@@ -231,3 +231,84 @@ def transfer_keypoints(
     query = np.asarray(_interpolate_embeddings(jnp.asarray(kps), jnp.asarray(source_points), jnp.asarray(src_emb)))
     tgt_emb = embed(model, target_points)
     return _keypoint_match(source_points, src_emb, query, kps, target_points, tgt_emb, threshold, cycle_tol, warn)
+
+
+def _refine(target_points: np.ndarray, scores: np.ndarray, idx: np.ndarray, k: int, temperature: float):
+    """Softmax-weighted mean of the ``k`` best-scoring target points of each query (sub-point accuracy)."""
+    if k <= 1:
+        return target_points[idx]
+    k = min(k, scores.shape[1])
+    top = np.argpartition(-scores, k - 1, axis=1)[:, :k]
+    s = np.take_along_axis(scores, top, axis=1)
+    w = np.exp((s - s.max(axis=1, keepdims=True)) / temperature)
+    w = w / w.sum(axis=1, keepdims=True)
+    return np.einsum("qk,qkd->qd", w, target_points[top]).astype(np.float32)
+
+
+class KeypointTracker:
+    """Track keypoints from one reference observation through later observations (closed loop).
+
+    The reference cloud (the demonstration's or the episode's first observed deformable cloud)
+    and the keypoints' positions on it are embedded once; each call embeds only today's cloud::
+
+        tracker = KeypointTracker(model, ref_points, ref_keypoints)   # (N, 3), (K, 3) [m]
+        positions, confidence = tracker(current_points)               # (K, 3) [m], (K,)
+
+    A call returns a :class:`KeypointMatch` (unpacks as ``positions, confidence``; also
+    ``low_confidence``, ``cycle_error``, ``indices``). ``positions`` is the softmax-weighted mean
+    (``refine_temperature``) of the ``refine_k`` best-matching points of today's cloud (``refine_k``
+    = 1: the best point itself). Keypoints need not be cloud points: their embeddings are
+    interpolated from the 3 nearest reference points, so a keypoint that is hidden in the
+    reference view (the bottom layer of a bag seen from above) takes the embedding of the
+    visible surface above it, and is tracked to that surface.
+    """
+
+    def __init__(
+        self,
+        model: PointNet2,
+        reference_points,
+        reference_keypoints,
+        refine_k: int = 8,
+        refine_temperature: float = 0.02,
+        threshold: float = LOW_CONFIDENCE_THRESHOLD,
+        cycle_tol: float = CYCLE_TOLERANCE,
+        warn: bool = False,
+    ):
+        self.model = model
+        self.reference_points = np.asarray(reference_points, np.float32)
+        self.reference_keypoints = np.asarray(reference_keypoints, np.float32).reshape(-1, 3)
+        self.reference_embeddings = embed(model, self.reference_points)
+        self.query = np.asarray(
+            _interpolate_embeddings(
+                jnp.asarray(self.reference_keypoints),
+                jnp.asarray(self.reference_points),
+                jnp.asarray(self.reference_embeddings),
+            )
+        )
+        self.refine_k, self.refine_temperature = int(refine_k), float(refine_temperature)
+        self.threshold, self.cycle_tol, self.warn = threshold, cycle_tol, warn
+        self._diag = float(np.linalg.norm(np.ptp(self.reference_points, axis=0)))
+
+    def __call__(self, current_points) -> KeypointMatch:
+        pts = np.asarray(current_points, np.float32)
+        emb = embed(self.model, pts)
+        scores = self.query @ emb.T  # (K, M)
+        idx = np.argmax(scores, axis=1)
+        score = scores[np.arange(idx.size), idx].astype(np.float32)
+        back = np.argmax(emb[idx] @ self.reference_embeddings.T, axis=1)
+        cycle = np.linalg.norm(self.reference_points[back] - self.reference_keypoints, axis=-1).astype(np.float32)
+        low = (score < self.threshold) | (cycle > self.cycle_tol * self._diag)
+        result = KeypointMatch(
+            positions=_refine(pts, scores, idx, self.refine_k, self.refine_temperature),
+            confidence=score,
+            indices=idx,
+            cycle_error=cycle,
+            low_confidence=low,
+        )
+        if self.warn and result.any_low_confidence:
+            warnings.warn(
+                f"dense tracking: {int(low.sum())} of {low.size} keypoints have low confidence",
+                LowConfidenceWarning,
+                stacklevel=2,
+            )
+        return result

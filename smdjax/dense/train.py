@@ -70,6 +70,15 @@ class LossConfig:
       co_weight, c2f_weight: weights of L_CO and L_C2F (L_CD has weight 1).
       co_mode: ``"skeleton"`` (paper: ordered skeleton points) or ``"template"`` (dense pairs
         through the shared template parametrisation).
+      layer_aware: measure the template distances of the negative exclusion and of L_C2F's hard
+        negatives in ``(u, v)`` only, ignoring the layer coordinate ``w``. The two layers of a bag
+        or shirt lie millimetres (or a few cm for a padded bag) apart at the same ``(u, v)``;
+        without this the other layer is a "far" negative (template distance 1, the largest
+        L_C2F weight) that is geometrically indistinguishable from the positive.
+      rotation: augmentation of every cloud in every stage: ``"default"`` (about z by any angle
+        in the planar stages, uniform SO(3) in fine-tuning) or ``"yaw"`` (about z by at most
+        ``rotation_yaw_deg``, for the task distribution where z is up and the yaw is small).
+      rotation_yaw_deg: see ``rotation``.
     """
 
     temperature: float = 0.1
@@ -83,6 +92,9 @@ class LossConfig:
     co_weight: float = 1.0
     c2f_weight: float = 0.5
     co_mode: str = "skeleton"
+    layer_aware: bool = False
+    rotation: str = "default"
+    rotation_yaw_deg: float = 180.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,6 +169,22 @@ def random_rotations(key: jax.Array, count: int, planar: bool) -> jax.Array:
     return quat_to_matrix(q)
 
 
+def augment_rotations(key: jax.Array, count: int, planar: bool, cfg: LossConfig) -> jax.Array:
+    """``(count, 3, 3)`` augmentation rotations of a stage (see :class:`LossConfig` ``rotation``)."""
+    if cfg.rotation == "default":
+        return random_rotations(key, count, planar)
+    if cfg.rotation != "yaw":
+        raise ValueError(f"unknown rotation augmentation {cfg.rotation!r}")
+    ang = jax.random.uniform(key, (count,), minval=-1.0, maxval=1.0) * jnp.deg2rad(cfg.rotation_yaw_deg)
+    q = jnp.stack([jnp.zeros_like(ang), jnp.zeros_like(ang), jnp.sin(ang / 2), jnp.cos(ang / 2)], -1)
+    return quat_to_matrix(q)
+
+
+def _uv(template: jax.Array, cfg: LossConfig) -> jax.Array:
+    """The template coordinates that distances are measured in (``(u, v)`` if layer-aware)."""
+    return template[..., :2] if cfg.layer_aware else template
+
+
 def rotate_clouds(points: jax.Array, mask: jax.Array, rotations: jax.Array) -> jax.Array:
     """Rotate each cloud ``(B, N, 3)`` about its masked centroid by ``rotations (B, 3, 3)``."""
     w = mask[..., None].astype(points.dtype)
@@ -194,12 +222,13 @@ def pair_losses(ea, eb, ta, ma, tb, mb, key, cfg: LossConfig, with_c2f: bool):
     gt, gt_valid = template_match(ta, ma, tb, mb, cfg.match_tol)
     q, qv = _sample_queries(k1, gt_valid, cfg.num_queries)
     pos = gt[q]
-    neg, negv = _sample_negatives(k2, mb, tb, pos, (cfg.num_queries, cfg.num_negatives), cfg.negative_exclusion)
+    uvb = _uv(tb, cfg)
+    neg, negv = _sample_negatives(k2, mb, uvb, pos, (cfg.num_queries, cfg.num_negatives), cfg.negative_exclusion)
     l_nce = losses.info_nce(ea[q], eb[pos], eb[neg], qv, negv, cfg.temperature)
     if not with_c2f:
         return l_nce, jnp.zeros(())
     l_c2f = losses.c2f_loss(
-        ea[q], eb[pos], eb, tb, tb[pos], mb, qv, cfg.c2f_alpha, cfg.c2f_beta, cfg.temperature, cfg.c2f_num_hard
+        ea[q], eb[pos], eb, uvb, uvb[pos], mb, qv, cfg.c2f_alpha, cfg.c2f_beta, cfg.temperature, cfg.c2f_num_hard
     )
     return l_nce, l_c2f
 
@@ -207,7 +236,7 @@ def pair_losses(ea, eb, ta, ma, tb, mb, key, cfg: LossConfig, with_c2f: bool):
 def skeleton_loss(ea, ec, sa, sva, sc, svc, mc, tc, key, cfg: LossConfig):
     """L_CO over the ordered skeleton points visible in both clouds (150 negatives each)."""
     valid = sva & svc
-    neg, negv = _sample_negatives(key, mc, tc, sc, (sa.shape[0], cfg.num_negatives), cfg.negative_exclusion)
+    neg, negv = _sample_negatives(key, mc, _uv(tc, cfg), sc, (sa.shape[0], cfg.num_negatives), cfg.negative_exclusion)
     return losses.info_nce(ea[sa], ec[sc], ec[neg], valid, negv, cfg.temperature)
 
 
@@ -217,7 +246,7 @@ def triplet_loss(model: PointNet2, batch: dict, key: jax.Array, cfg: LossConfig,
     k_rot, k_pair = jax.random.split(key)
     pts = batch["points"].reshape(three * b, n, 3)
     mask = batch["mask"].reshape(three * b, n)
-    pts = rotate_clouds(pts, mask, random_rotations(k_rot, three * b, planar))
+    pts = rotate_clouds(pts, mask, augment_rotations(k_rot, three * b, planar, cfg))
     emb = model(pts, mask).reshape(three, b, n, -1)
     keys = jax.random.split(k_pair, 2 * b).reshape(2, b)
     t, m = batch["template"], batch["mask"]
@@ -240,10 +269,12 @@ def triplet_loss(model: PointNet2, batch: dict, key: jax.Array, cfg: LossConfig,
     return total, parts
 
 
-def distill_batch_loss(student: PointNet2, teacher: PointNet2, batch: dict, key: jax.Array):
+def distill_batch_loss(
+    student: PointNet2, teacher: PointNet2, batch: dict, key: jax.Array, cfg: LossConfig = LossConfig()
+):
     """L_distill on a batch ``{points (B, N, 3), mask (B, N)}`` rotated about z."""
     pts, mask = batch["points"], batch["mask"]
-    pts = rotate_clouds(pts, mask, random_rotations(key, pts.shape[0], planar=True))
+    pts = rotate_clouds(pts, mask, augment_rotations(key, pts.shape[0], True, cfg))
     target = jax.lax.stop_gradient(teacher(pts, mask))
     loss = losses.distill_loss(student(pts, mask), target, mask)
     return loss, {"distill": loss}
@@ -342,11 +373,15 @@ def run_stage(
         t0 = time.time()
         bar = tqdm(range(start, stage.steps), desc=f"dense {name}", disable=not progress)
         acc: dict[str, list] = {}
+        t_first = None
         for i in bar:
             if stage.max_seconds is not None and time.time() - t0 > stage.max_seconds:
                 break
             batch = next_batch()
             params, opt_state, loss, parts = step(params, opt_state, batch, jax.random.fold_in(root, i), extra)
+            if t_first is None:  # compilation + first step, excluded from the steps/s figure
+                jax.block_until_ready(loss)
+                t_first = time.time() - t0
             for k, v in {"total": loss, **parts}.items():
                 acc.setdefault(k, []).append(v)
             if (i + 1) % log_every == 0 or i + 1 == stage.steps:
@@ -363,7 +398,11 @@ def run_stage(
     if history:
         plot_losses(history, stage_dir / "loss.png", f"dense {name}")
     steps_done = history[-1]["step"] if history else start
-    meta = {"stage": name, "steps": steps_done, "seconds": time.time() - t0, **(metadata or {})}
+    seconds = time.time() - t0
+    meta = {"stage": name, "steps": steps_done, "seconds": seconds, **(metadata or {})}
+    if t_first is not None and steps_done - start > 1:
+        meta["first_step_seconds"] = t_first
+        meta["steps_per_second"] = (steps_done - start - 1) / max(seconds - t_first, 1e-9)
     if history:
         meta["final_loss"] = history[-1]
     ckpt_lib.save_model(stage_dir / "model", trained, meta)
@@ -433,7 +472,7 @@ def train_distill(
         return {k: v[idx] for k, v in pool.items()}
 
     def loss_fn(m, batch, key, teacher_params):
-        return distill_batch_loss(m, nnx.merge(t_graph, teacher_params), batch, key)
+        return distill_batch_loss(m, nnx.merge(t_graph, teacher_params), batch, key, cfg.loss)
 
     student, _ = run_stage(
         "distill", student, loss_fn, next_batch, cfg.distill, workdir, cfg.seed + 1, t_params,
