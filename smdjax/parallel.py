@@ -320,6 +320,34 @@ def make_data_parallel_step(loss_fn: Callable, graphdef, optimizer, mesh: Mesh, 
     return jax.jit(step, in_shardings=(rep, rep, batch_shardings, rep), out_shardings=rep)
 
 
+def synthetic_triplets(batch_size: int, num_points: int = 64, num_skeleton: int = 6, seed: int = 0) -> dict:
+    """A seeded synthetic triplet batch laid out as :meth:`smdjax.dense.train.TripletSampler.batch`.
+
+    For benchmarks and tests of data-parallel training (no dataset generation). Cloud ``b`` is
+    cloud ``a``'s template points permuted and jittered (same object, another deformation), ``c``
+    another random object; the last 8 points of every cloud are padding.
+
+    Returns ``points (3, B, N, 3) [m]``, ``mask (3, B, N)``, ``template (3, B, N, 3)``,
+    ``skeleton_index (3, B, S)``, ``skeleton_valid (3, B, S)``.
+    """
+    rng = np.random.default_rng(seed)
+    template = rng.uniform(size=(3, batch_size, num_points, 3)).astype(np.float32)
+    perm = rng.permutation(num_points)
+    template[1] = template[0][:, perm]
+    points = 0.2 * template + 0.005 * rng.normal(size=template.shape).astype(np.float32)
+    mask = np.ones((3, batch_size, num_points), bool)
+    mask[..., -8:] = False
+    points = points * mask[..., None]
+    skeleton = rng.integers(0, num_points - 8, size=(3, batch_size, num_skeleton)).astype(np.int32)
+    return {
+        "points": points.astype(np.float32),
+        "mask": mask,
+        "template": template,
+        "skeleton_index": skeleton,
+        "skeleton_valid": np.ones((3, batch_size, num_skeleton), bool),
+    }
+
+
 # ---------------------------------------------------------------------------------------------
 # Pure-JAX batched work over the mesh
 # ---------------------------------------------------------------------------------------------

@@ -30,31 +30,8 @@ def _max_abs_tree_diff(a, b) -> float:
     return max(jax.tree.leaves(diffs))
 
 
-def synthetic_triplets(batch_size: int, num_points: int = 64, num_skeleton: int = 6, seed: int = SEED) -> dict:
-    """A seeded triplet batch ``{key: (3, B, ...)}`` as :class:`smdjax.dense.train.TripletSampler` gives.
-
-    Cloud ``b`` is cloud ``a``'s template points permuted and jittered (same object, another
-    deformation), ``c`` another random object; the last 8 points of every cloud are padding.
-    """
-    rng = np.random.default_rng(seed)
-    template = rng.uniform(size=(3, batch_size, num_points, 3)).astype(np.float32)
-    perm = rng.permutation(num_points)
-    template[1] = template[0][:, perm]
-    points = 0.2 * template + 0.005 * rng.normal(size=template.shape).astype(np.float32)
-    mask = np.ones((3, batch_size, num_points), bool)
-    mask[..., -8:] = False
-    points = points * mask[..., None]
-    skeleton = rng.integers(0, num_points - 8, size=(3, batch_size, num_skeleton)).astype(np.int32)
-    return {
-        "points": points.astype(np.float32),
-        "mask": mask,
-        "template": template,
-        "skeleton_index": skeleton,
-        "skeleton_valid": np.ones((3, batch_size, num_skeleton), bool),
-    }
-
-
 def _dense_setup(batch_size: int, steps: int):
+    from smdjax import parallel
     from smdjax.dense import train
     from smdjax.dense.network import TINY_CONFIG
 
@@ -70,7 +47,7 @@ def _dense_setup(batch_size: int, steps: int):
     )
     loss_cfg = train.LossConfig(num_queries=16, num_negatives=12, c2f_num_hard=4)
     stage = train.StageConfig(steps=steps, batch_size=batch_size, learning_rate=1e-2, warmup_steps=1)
-    batches = [synthetic_triplets(batch_size, seed=SEED + i) for i in range(steps)]
+    batches = [parallel.synthetic_triplets(batch_size, seed=SEED + i) for i in range(steps)]
 
     def loss_fn(m, b, key, extra):
         return train.triplet_loss(m, b, key, loss_cfg, planar=False, with_c2f=True)
@@ -125,7 +102,7 @@ def check_dense_step() -> dict:
         "seconds_many": t2 - t1,
     }
     try:
-        parallel.shard_batch(synthetic_triplets(6), parallel.make_mesh(NUM_DEVICES), 1)
+        parallel.shard_batch(parallel.synthetic_triplets(6), parallel.make_mesh(NUM_DEVICES), 1)
         out["indivisible_error"] = ""
     except ValueError as e:
         out["indivisible_error"] = str(e)
@@ -250,17 +227,11 @@ def check_restarts() -> dict:
     num_frames, num_worlds, restarts = 3, 2, 4
     scene = _patch_scene()
     rollout = get_backend("mjx").make_rollout(scene, num_worlds, num_frames)
-    config = gradient.OptimConfig(steps=3, num_waypoints=1, restarts=num_worlds, learning_rate=0.01, w_ori=0.0)
+    config = gradient.OptimConfig(steps=3, num_waypoints=1, restarts=num_worlds, learning_rate=0.002)
     start = _tool_poses([0.0], num_frames)[0, 0].astype(np.float32)
     reference = start[None].copy()
     reference[0, 2] = 0.03
-    problem = gradient.KeypointProblem(
-        rigid_body_points=np.array([[0.0, 0.0, -0.015], [0.02, 0.0, -0.015], [-0.02, 0.0, -0.015]], np.float32),
-        deformable_particles=np.array([4, 5, 3], np.int32),
-        deformable_offsets=np.zeros((3, 3), np.float32),
-        plane_order=np.array([0, 1, 2], np.int32),
-        table_points=np.zeros((1, 3), np.float32),
-    )
+    problem = _toy_problem()
     rng = np.random.default_rng(SEED)
     init = (0.005 * rng.normal(size=(restarts, 1, 6))).astype(np.float32)
     targets = _grasp(scene, num_worlds, num_frames)
@@ -278,8 +249,8 @@ def check_restarts() -> dict:
         "delta_max_abs_diff": float(np.max(np.abs(one.deltas - many.deltas))),
         "loss_max_abs_diff": float(np.max(np.abs(one.loss_history - many.loss_history))),
         "loss_scale": float(np.max(np.abs(one.loss_history))),
-        "delta_change": float(np.max(np.abs(many.deltas - init))),
-        "restart0_vs_optimize_stage": abs(float(many.loss_history[0, 0]) - float(ref.loss_history[0, 0])),
+        "delta_change": float(np.min(np.max(np.abs(many.deltas - init), axis=(1, 2)))),
+        "loss_decrease": float(np.min(many.loss_history[0] - many.losses)),
         "restart0_history_diff": float(np.max(np.abs(many.loss_history[:, 0] - ref.loss_history[:, 0]))),
         "best_restart": many.best_restart,
         "seconds_one": t1 - t0,
@@ -287,7 +258,146 @@ def check_restarts() -> dict:
     }
 
 
+# ---------------------------------------------------------------------------------------------
+# Cheap checks (default suite): the same machinery on tiny pure-JAX stand-ins
+# ---------------------------------------------------------------------------------------------
+#: Drag of the stand-in rollout: gain [-] and radius [m] of the tool's influence on a particle.
+DRAG_GAIN, DRAG_RADIUS = 0.8, 0.03
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DragRollout:
+    """A pure-JAX stand-in of the ``Rollout`` protocol (cheap to compile): the tool drags particles.
+
+    Each frame a particle moves by ``DRAG_GAIN * exp(-|x - tool|^2 / DRAG_RADIUS^2)`` times the
+    tool's displacement; smooth and nonlinear, so the waypoint optimiser has a real gradient.
+    ``state (B, P, 3)``, ``rigid_poses (B, F+1, 7)`` -> ``trajectory (B, F+1, P, 3)``.
+    """
+
+    scene: object
+    num_worlds: int
+    num_frames: int
+
+    def initial_state(self):
+        from smdjax.sim.base import SimState
+
+        q = jnp.broadcast_to(jnp.asarray(self.scene.cloth.vertices, jnp.float32), (self.num_worlds, 9, 3))
+        return SimState(q, jnp.zeros_like(q))
+
+    def __call__(self, state, rigid_poses, grasp_targets):
+        from smdjax.sim.base import SimState
+
+        if state.particle_q.shape[0] != self.num_worlds or rigid_poses.shape[0] != self.num_worlds:
+            raise ValueError(f"DragRollout: expected {self.num_worlds} worlds")
+        tool = rigid_poses[..., :3]  # (B, F+1, 3)
+
+        def frame(q, inputs):
+            a, b = inputs  # (B, 3) tool position at the frame's start and end
+            w = jnp.exp(-jnp.sum((q - a[:, None]) ** 2, -1, keepdims=True) / DRAG_RADIUS**2)
+            q = q + DRAG_GAIN * w * (b - a)[:, None]
+            return q, q
+
+        xs = (jnp.moveaxis(tool[:, :-1], 1, 0), jnp.moveaxis(tool[:, 1:], 1, 0))
+        q, traj = jax.lax.scan(frame, state.particle_q, xs)
+        traj = jnp.concatenate([state.particle_q[:, None], jnp.moveaxis(traj, 0, 1)], axis=1)
+        return SimState(q, (traj[:, -1] - traj[:, -2]) / self.scene.frame_dt), traj
+
+
+def _toy_problem():
+    from smdjax.optim import gradient
+
+    return gradient.KeypointProblem(
+        rigid_body_points=np.array([[0.0, -0.03, -0.015], [0.0, 0.0, -0.015], [-0.03, 0.0, -0.015]], np.float32),
+        deformable_particles=np.array([3, 4, 1], np.int32),
+        deformable_offsets=np.zeros((3, 3), np.float32),
+        plane_order=np.array([0, 1, 2], np.int32),
+        table_points=np.zeros((1, 3), np.float32),
+    )
+
+
+def check_toy() -> dict:
+    """Data-parallel step, ShardedRollout and sharded_restarts on 1 vs 4 devices with tiny stand-ins."""
+    from flax import nnx
+
+    from smdjax import parallel
+    from smdjax.dense import train
+    from smdjax.optim import gradient
+
+    out = {"devices": len(jax.devices())}
+    # 1. data-parallel step of a linear model, train.make_optimizer (clip + AdamW), keyed noise in the loss
+    rng = np.random.default_rng(SEED)
+    batches = [
+        {"x": rng.normal(size=(8, 3)).astype(np.float32), "y": rng.normal(size=(8, 2)).astype(np.float32)}
+        for _ in range(5)
+    ]
+
+    def loss_fn(model, batch, key, extra):
+        noise = 0.01 * jax.random.normal(key, batch["y"].shape)
+        loss = jnp.mean((model(batch["x"]) - batch["y"] - noise) ** 2)
+        return loss, {"mse": loss}
+
+    stage = train.StageConfig(steps=5, batch_size=8, learning_rate=0.05, warmup_steps=1)
+
+    def steps(mesh):
+        graphdef, params = nnx.split(nnx.Linear(3, 2, rngs=nnx.Rngs(SEED)))
+        tx = train.make_optimizer(stage)
+        step = parallel.make_data_parallel_step(loss_fn, graphdef, tx, mesh, batches[0], batch_axis=0)
+        params = parallel.replicate(params, mesh)
+        opt_state = parallel.replicate(tx.init(params), mesh)
+        losses = []
+        for i, b in enumerate(batches):
+            key = jax.random.fold_in(jax.random.key(SEED), i)
+            params, opt_state, loss, _ = step(params, opt_state, parallel.shard_batch(b, mesh), key)
+            losses.append(float(loss))
+        return params, losses
+
+    (p1, l1), (p4, l4) = steps(parallel.make_mesh(1)), steps(parallel.make_mesh(NUM_DEVICES))
+    out["step_param_max_abs_diff"] = _max_abs_tree_diff(p1, p4)
+    out["step_loss_one"], out["step_loss_many"] = l1, l4
+    out["step_params_replicated_on"] = len(jax.tree.leaves(p4)[0].sharding.device_set)
+
+    # 2. ShardedRollout over 4 devices (2 worlds each) vs the 8-world rollout
+    scene = _patch_scene()
+    num_worlds, num_frames = 8, 4
+    poses = jnp.asarray(_tool_poses(np.linspace(0.0, 0.01, num_worlds), num_frames), jnp.float32)
+    poses = poses.at[..., 0].set(jnp.linspace(0.0, 0.02, num_frames + 1))
+    targets = jnp.asarray(_grasp(scene, num_worlds, num_frames), jnp.float32)
+    full = DragRollout(scene, num_worlds, num_frames)
+    _, ref = full(full.initial_state(), poses, targets)
+    mesh = parallel.make_mesh(NUM_DEVICES)
+    sharded = parallel.ShardedRollout(DragRollout(scene, num_worlds // NUM_DEVICES, num_frames), mesh)
+    _, traj = jax.jit(sharded.__call__)(sharded.initial_state(), poses, targets)
+    out["rollout_max_abs_diff"] = float(np.max(np.abs(np.asarray(traj) - np.asarray(ref))))
+    out["rollout_motion"] = float(np.max(np.abs(np.asarray(ref)[:, -1] - np.asarray(ref)[:, 0])))
+    out["rollout_shards"] = len(traj.addressable_shards)
+    out["rollout_num_worlds"] = sharded.num_worlds
+
+    # 3. sharded restarts (DragRollout, 2 smoothing worlds) on 1 vs 4 devices (restart 0 vs
+    #    optimize_stage is checked with MJX in check_restarts: another compilation)
+    rollout = DragRollout(scene, 2, 3)
+    config = gradient.OptimConfig(steps=4, num_waypoints=1, restarts=2, learning_rate=0.002)
+    start = _tool_poses([0.0], 3)[0, 0].astype(np.float32)
+    reference = start[None].copy()
+    reference[0, 2] = 0.03
+    init = (0.005 * rng.normal(size=(4, 1, 6))).astype(np.float32)
+    args = (rollout, rollout.initial_state(), start, reference, _grasp(scene, 2, 3), _toy_problem(), config, init)
+    one = parallel.sharded_restarts(*args, mesh=parallel.make_mesh(1))
+    many = parallel.sharded_restarts(*args, mesh=mesh)
+    out["restart_delta_max_abs_diff"] = float(np.max(np.abs(one.deltas - many.deltas)))
+    out["restart_loss_max_abs_diff"] = float(np.max(np.abs(one.loss_history - many.loss_history)))
+    out["restart_loss_scale"] = float(np.max(np.abs(one.loss_history)))
+    out["restart_delta_change"] = float(np.min(np.max(np.abs(many.deltas - init), axis=(1, 2))))
+    out["restart_loss_decrease"] = float(np.min(many.loss_history[0] - many.losses))
+    try:
+        parallel.sharded_restarts(*args[:-1], init[:3], mesh=mesh)
+        out["restart_indivisible_error"] = ""
+    except ValueError as e:
+        out["restart_indivisible_error"] = str(e)
+    return out
+
+
 CHECKS = {
+    "toy": check_toy,
     "dense_step": check_dense_step,
     "dense_stage": check_dense_stage,
     "mjx": check_mjx,

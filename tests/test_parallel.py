@@ -5,10 +5,11 @@ JAX fixes the number of CPU devices at import, so the multi-device checks run in
 pytest process keeps its one device. Each check runs the same seeded work on one device and on a
 4-device mesh and reports the largest differences, asserted here against named tolerances.
 
-Default suite: the argument/environment handling, the bare data-parallel dense step (1 vs 4
-devices) and two Newton worker processes vs one. Marked slow (each compiles an MJX rollout or the
-full ``run_stage`` twice, minutes on a 2-core machine): ``run_stage`` vs ``run_stage_data_parallel``,
-sharded MJX rollouts and sharded optimiser restarts.
+Default suite: the argument/environment handling; the data-parallel step, ``ShardedRollout`` and
+``sharded_restarts`` on cheap stand-ins (a linear model, a pure-JAX "drag" rollout), 1 vs 4
+devices; two Newton worker processes vs one. Marked slow (each compiles a PointNet++ step or an
+MJX rollout twice, minutes on a 2-core machine): the dense step and ``run_stage`` vs
+``run_stage_data_parallel``, sharded MJX rollouts and sharded MJX optimiser restarts.
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ DENSE_LOSS_RTOL = 1e-6
 #: MJX rollout, float32 [m] and [m/s]: same per-world program on 2 vs 8 worlds (measured 7e-10 m, 6e-8 m/s).
 MJX_TRAJ_TOL = 1e-6
 MJX_QD_TOL = 1e-5
-#: Optimiser restarts (float32): waypoint offsets [m, rad] and losses after 3 steps.
+#: Optimiser restarts (float32): waypoint offsets [m, rad] and losses after 3-4 Adam steps (measured
+#: 2e-9 and 1e-8; components with a round-off-sized gradient would flip Adam's step, so the test
+#: problems have a real gradient in all six components).
 RESTART_DELTA_TOL = 1e-6
 RESTART_LOSS_RTOL = 1e-5
 #: Newton worlds never interact: a 2-process run equals the 1-process run to float32 round-off [m].
@@ -134,6 +137,25 @@ def _assert_dense(result: dict) -> None:
     assert "not divisible by the 4 devices" in result["indivisible_error"]
 
 
+def test_sharded_step_rollout_and_restarts_match_one_device():
+    """Cheap stand-ins (a linear model; a pure-JAX drag rollout) through the same parallel code."""
+    r = run_multidevice("toy")["toy"]
+    assert r["devices"] == NUM_HOST_DEVICES
+    # data-parallel step (train.make_optimizer, keyed loss): 5 steps, global batch 8 over 4 devices
+    assert r["step_params_replicated_on"] == NUM_HOST_DEVICES
+    assert r["step_param_max_abs_diff"] < DENSE_PARAM_TOL
+    np.testing.assert_allclose(r["step_loss_many"], r["step_loss_one"], rtol=DENSE_LOSS_RTOL)
+    # ShardedRollout: 8 worlds, 2 per device, equals the 8-world rollout
+    assert r["rollout_num_worlds"] == 8 and r["rollout_shards"] == NUM_HOST_DEVICES
+    assert r["rollout_motion"] > 1e-3 and r["rollout_max_abs_diff"] < MJX_TRAJ_TOL
+    # 4 restarts on 4 devices vs 1 device; every restart improved
+    assert r["restart_delta_change"] > 100 * RESTART_DELTA_TOL and r["restart_loss_decrease"] > 0.0
+    assert r["restart_delta_max_abs_diff"] < RESTART_DELTA_TOL
+    assert r["restart_loss_max_abs_diff"] < RESTART_LOSS_RTOL * r["restart_loss_scale"]
+    assert "restarts size 3 is not divisible by the 4 devices" in r["restart_indivisible_error"]
+
+
+@pytest.mark.slow
 def test_dense_data_parallel_step_matches_one_device():
     result = run_multidevice("dense_step")["dense_step"]
     assert result["devices"] == NUM_HOST_DEVICES
@@ -158,7 +180,7 @@ def test_sharded_mjx_rollout_matches_one_device():
 @pytest.mark.slow
 def test_sharded_restarts_match_one_device():
     result = run_multidevice("restarts")["restarts"]
-    assert result["delta_change"] > 100 * RESTART_DELTA_TOL  # the optimiser moved every restart
+    assert result["delta_change"] > 100 * RESTART_DELTA_TOL and result["loss_decrease"] > 0.0  # every restart moved
     assert result["delta_max_abs_diff"] < RESTART_DELTA_TOL
     assert result["loss_max_abs_diff"] < RESTART_LOSS_RTOL * result["loss_scale"]
     # restart 0 follows optimize_stage from the same start (same step, same smoothing noise)
