@@ -5,8 +5,14 @@
 each failure is recorded with the module that caused it (the paper's error breakdown: ``plan``,
 ``sparse``, ``dense``, ``rigid_tracking``, ``optimization``, ``other``).
 
-Observation mode of this version: ``privileged`` (deformable keypoints are read from the
-simulator's particles at the skeleton indices); the summary says so.
+Observation modes (the summary says which ran):
+
+* ``camera`` (default): the closed loop sees only the segmented, partial, noisy point clouds of
+  the simulated depth cameras (:mod:`smdjax.observe`) and the robots' own end-effector poses. A
+  belief state of the known cloth mesh is predicted with the executed commands and corrected
+  against each observation (:mod:`smdjax.tracking`); the optimiser plans from the belief. The
+  simulator's true state is read only to score the episode and to report the tracking error.
+* ``privileged``: the closed loop reads the simulator's particles (debugging).
 """
 
 from __future__ import annotations
@@ -18,12 +24,12 @@ from collections.abc import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from . import costs, geometry, sparse
+from . import costs, geometry, observe, sparse, tracking
 from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage, stage_loss
 from .sim import get_backend
 from .sim.base import SimState
 from .sim.newton import check_health
-from .tasks import get_task
+from .tasks import build_instance, get_task
 
 ERROR_MODULES = ("plan", "sparse", "dense", "rigid_tracking", "optimization", "other")
 
@@ -45,7 +51,10 @@ class EpisodeConfig:
     chunk_frames: int = 15
     lift_frames: int = 10
     grasp_count: int = 3
-    observation: str = "privileged"
+    observation: str = "camera"  # "camera" (observed clouds only) | "privileged" (simulator state)
+    cameras: dict = dataclasses.field(default_factory=dict)  # see smdjax.observe.cameras_from_config
+    tracker: tracking.TrackerConfig = dataclasses.field(default_factory=tracking.TrackerConfig)
+    observation_seed: int = 0
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
 
 
@@ -88,6 +97,68 @@ def _grasp_particles(instance, keypoint_particle: int, count: int) -> np.ndarray
     return np.sort(region[np.argsort(d)[:count]]).astype(np.int32)
 
 
+def _initial_world(scene) -> SimState:
+    """The world's state at t = 0 (one world): the scene's initial particles, at rest."""
+    q = jnp.asarray(scene.initial_positions())[None]
+    return SimState(q, jnp.zeros_like(q))
+
+
+def _log_tracking(log: list, belief_q: np.ndarray, world_q: np.ndarray, keypoints: np.ndarray, info: dict) -> None:
+    """Tracking error [m] of the belief against the simulator's truth (reported, never used): over
+    all particles and over the deformable keypoints of C_sparse (``keypoints`` particle ids)."""
+    err = np.linalg.norm(np.asarray(belief_q) - np.asarray(world_q), axis=-1)
+    log.append(
+        {
+            **info,
+            "mean_error_m": float(err.mean()),
+            "max_error_m": float(err.max()),
+            "keypoint_mean_error_m": float(err[keypoints].mean()),
+            "keypoint_max_error_m": float(err[keypoints].max()),
+        }
+    )
+
+
+def _first_belief(observer, scene, world: SimState, pose, log: list, keypoints) -> SimState:
+    """Belief at t = 0: the cloth's rest mesh (the known object model) registered to the first
+    observation; in privileged mode the world's state itself."""
+    if observer is None:
+        return world
+    prior = np.asarray(scene.cloth.vertices, np.float32)
+    if scene.loose_particles.shape[0]:
+        prior = np.concatenate([prior, np.asarray(scene.loose_particles, np.float32)])
+    world_q = np.asarray(world.particle_q[0])
+    q, info = observer.estimate(prior, observer.see(world_q, pose), pose)
+    _log_tracking(log, q, world_q, keypoints, {"frame": 0, **info})
+    q = jnp.asarray(q)[None]
+    return SimState(q, jnp.zeros_like(q))
+
+
+def _predict_and_correct(
+    observer, rollout, belief, world, poses, targets, scene, held_targets, log, keypoints
+) -> SimState:
+    """Advance the belief with the executed commands, then correct it against the new observation.
+
+    Robot A's gripper positions (its own end-effector) anchor the particles it holds."""
+    if observer is None:
+        return world
+    predicted, _ = rollout(belief, jnp.asarray(poses), jnp.asarray(targets))
+    held = np.asarray(held_targets)[:, 3] > 0.5
+    anchors = np.asarray(scene.grasp_indices)[held]
+    world_q = np.asarray(world.particle_q[0])
+    pose = np.asarray(poses[0][-1])
+    q, info = observer.estimate(
+        np.asarray(predicted.particle_q[0]),
+        observer.see(world_q, pose),
+        pose,
+        anchors=anchors,
+        anchor_targets=np.asarray(held_targets)[held, :3],
+        anchor_weights=np.ones(anchors.shape[0], np.float32),
+    )
+    frame = (log[-1]["frame"] if log else 0) + int(np.asarray(poses).shape[1]) - 1
+    _log_tracking(log, q, world_q, keypoints, {"frame": frame, **info})
+    return SimState(jnp.asarray(q)[None], predicted.particle_qd)
+
+
 def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | None = None) -> EpisodeRecord:
     """Run one episode; see the module docstring. ``progress(stage, fraction)`` reports progress."""
     t_start = time.perf_counter()
@@ -105,7 +176,7 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
 
     # --- demonstration and sparse correspondences ---------------------------------------
     say("demonstration", 0.0)
-    demo_instance = task.build(config.task_config, config.demo_seed)
+    demo_instance = build_instance(config.task, config.task_config, config.demo_seed, backend)
     demo = task.demonstrate(demo_instance, backend)
     summary["demo_success"] = bool(demo.success.success)
     surface = demo_instance.scene.rigid.surface_points
@@ -122,7 +193,8 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
         raise
 
     # --- execution instance (one-shot transfer when the seeds differ) ------------------------
-    instance = task.build(config.task_config, config.seed)
+    instance = build_instance(config.task, config.task_config, config.seed, backend)
+    summary["initial_deformation"] = instance.extras.get("initial_deformation")
     if config.seed != config.demo_seed:
         kr_body = _transfer_rigid_points(kr_body, surface, instance.scene.rigid.surface_points)
         summary["transfer"] = "template (normalised rigid bbox, ordered deformable skeleton)"
@@ -148,7 +220,16 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
     summary["stages"] = [s.name for s in plan.stages]
 
     # --- execute the stages ---------------------------------------------------------------
-    state = None
+    if config.observation not in ("camera", "privileged"):
+        raise ValueError(f"observation must be 'camera' or 'privileged', got {config.observation!r}")
+    observer = None
+    if config.observation == "camera":
+        observer = tracking.Observer(
+            instance.scene, observe.cameras_from_config(config.cameras), config.tracker, seed=config.observation_seed
+        )
+    tracking_log: list[dict] = []
+    world = _initial_world(instance.scene)  # the simulated world (ground truth)
+    belief = None  # what the closed loop believes; set from the first observation
     scene = instance.scene
     pose = np.asarray(instance.rigid_initial_pose, np.float32)
     executed_q, executed_poses, loss_history = [], [], []
@@ -168,13 +249,25 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                 height = float(stage.params.get("height_m", instance.extras["config"]["lift_height"]))
                 lift = task.lift_targets(instance, config.lift_frames, height)
                 rollout = backend.make_rollout(scene, 1, config.lift_frames)
-                state = state or rollout.initial_state()
+                belief = belief or _first_belief(observer, instance.scene, world, pose, tracking_log, deform_particles)
                 poses = np.broadcast_to(pose, (config.lift_frames + 1, 7))[None]
-                state, traj = rollout(state, jnp.asarray(poses), jnp.asarray(lift[None]))
+                world, traj = rollout(world, jnp.asarray(poses), jnp.asarray(lift[None]))
                 check_health(np.asarray(traj), scene)
                 executed_q.append(np.asarray(traj[0]))
                 executed_poses.append(poses[0])
                 held_targets = lift[-1]
+                belief = _predict_and_correct(
+                    observer,
+                    rollout,
+                    belief,
+                    world,
+                    poses,
+                    lift[None],
+                    scene,
+                    held_targets,
+                    tracking_log,
+                    deform_particles,
+                )
             # rigid grasps: robot B holds the rigid body from the start (kinematic grasp)
             continue
         # interaction stage: closed-loop gradient optimisation
@@ -187,12 +280,9 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
         while remaining > 0:
             horizon = remaining
             rollout = backend.make_rollout(scene, opt.restarts, horizon)
-            if state is None:
-                state = SimState(
-                    *(x[:1] for x in (rollout.initial_state().particle_q, rollout.initial_state().particle_qd))
-                )
+            belief = belief or _first_belief(observer, instance.scene, world, pose, tracking_log, deform_particles)
             batch_state = SimState(
-                jnp.repeat(state.particle_q, opt.restarts, 0), jnp.repeat(state.particle_qd, opt.restarts, 0)
+                jnp.repeat(belief.particle_q, opt.restarts, 0), jnp.repeat(belief.particle_qd, opt.restarts, 0)
             )
             targets = np.broadcast_to(held_targets, (opt.restarts, horizon + 1) + held_targets.shape)
             problem = KeypointProblem(
@@ -207,7 +297,7 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                 # deformable ones now (Kabsch, ignoring dynamics), reached along a geodesic; the
                 # gradient through the rollout then refines it with the cloth's response.
                 goal = geometry.fit_rigid_transform(
-                    jnp.asarray(rigid_pairs), state.particle_q[0][jnp.asarray(deform_particles)]
+                    jnp.asarray(rigid_pairs), belief.particle_q[0][jnp.asarray(deform_particles)]
                 )
                 fractions = jnp.arange(1, opt.num_waypoints + 1) / opt.num_waypoints
                 if opt.initial_guess not in ("kabsch", "stay"):
@@ -263,8 +353,20 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
             exec_rollout = backend.make_rollout(scene, 1, chunk)
             poses = result.poses[: chunk + 1][None]
             exec_targets = np.broadcast_to(held_targets, (1, chunk + 1) + held_targets.shape)
-            state, traj = exec_rollout(state, jnp.asarray(poses), jnp.asarray(exec_targets))
+            world, traj = exec_rollout(world, jnp.asarray(poses), jnp.asarray(exec_targets))
             check_health(np.asarray(traj), scene)
+            belief = _predict_and_correct(
+                observer,
+                exec_rollout,
+                belief,
+                world,
+                poses,
+                exec_targets,
+                scene,
+                held_targets,
+                tracking_log,
+                deform_particles,
+            )
             executed_q.append(np.asarray(traj[0]))
             executed_poses.append(poses[0])
             pose = np.asarray(result.poses[chunk], np.float32)
@@ -299,6 +401,13 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
         final_loss=final_loss,
         optimizer_terms=final_terms,
         num_pairs=corr.num_pairs,
+        tracking=tracking_log,
+        tracking_keypoint_error_mean_m=float(np.mean([t["keypoint_mean_error_m"] for t in tracking_log]))
+        if tracking_log
+        else None,
+        tracking_keypoint_error_max_m=float(np.max([t["keypoint_max_error_m"] for t in tracking_log]))
+        if tracking_log
+        else None,
         tau_m=corr.tau,
         wall_time_s=time.perf_counter() - t_start,
     )

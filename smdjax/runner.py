@@ -20,6 +20,13 @@ def episode_config(cfg) -> EpisodeConfig:
     unknown = set(c.get("optim", {})) - optim_fields
     if unknown:
         raise ValueError(f"unknown optim options {sorted(unknown)}; known: {sorted(optim_fields)}")
+    from .tracking import TrackerConfig
+
+    obs = dict(c.get("observation") or {})
+    tracker_fields = {f.name for f in dataclasses.fields(TrackerConfig)}
+    unknown = set(obs.get("tracker") or {}) - tracker_fields
+    if unknown:
+        raise ValueError(f"unknown observation.tracker options {sorted(unknown)}; known: {sorted(tracker_fields)}")
     return EpisodeConfig(
         task=c["task"],
         task_config=dict(c.get("task_config") or {}),
@@ -33,6 +40,10 @@ def episode_config(cfg) -> EpisodeConfig:
         horizon_frames=int(c["closed_loop"]["horizon_frames"]),
         chunk_frames=int(c["closed_loop"]["chunk_frames"]),
         lift_frames=int(c["closed_loop"]["lift_frames"]),
+        observation=obs.get("mode", "camera"),
+        observation_seed=int(obs.get("seed", 0)),
+        cameras=dict(obs.get("cameras") or {}),
+        tracker=TrackerConfig(**(obs.get("tracker") or {})),
         optim=OptimConfig(**c.get("optim", {})),
     )
 
@@ -65,6 +76,12 @@ def run_from_config(cfg) -> dict:
         f"{status}: {summary['success_reason']}\n"
         f"  final c_pos = {summary['final_c_pos_m']:.4f} m, final c_ori = {summary['final_c_ori_deg']:.2f} deg, "
         f"iterations = {summary['iterations']}, wall time = {summary['wall_time_s']:.1f} s\n"
-        f"  planner = {summary['planner']}, observation = {summary['observation']}, outputs in {out}"
+        f"  planner = {summary['planner']}, observation = {summary['observation']}"
+        + (
+            f" (keypoint tracking error mean {summary['tracking_keypoint_error_mean_m']:.4f} m)"
+            if summary.get("tracking_keypoint_error_mean_m") is not None
+            else ""
+        )
+        + f", outputs in {out}"
     )
     return summary

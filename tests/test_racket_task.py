@@ -57,17 +57,37 @@ def test_demonstration_succeeds_and_bad_trajectories_fail(demo):
     assert not report.success and "inside" in report.reason
 
 
-def test_episode_smoke_runs_all_stages():
+# After each correction the belief explains the 2 mm-noise clouds within this RMS distance [m].
+SURFACE_TOLERANCE = 0.006
+
+
+@pytest.mark.parametrize("observation", ["camera", "privileged"])
+def test_episode_smoke_runs_all_stages(observation):
+    deformation = {"kind": "pinch_drag" if observation == "camera" else "none", "move_frames": 3, "settle_frames": 6}
     config = EpisodeConfig(
-        task_config=TINY, horizon_frames=8, chunk_frames=8, lift_frames=4, optim=OptimConfig(steps=2, restarts=2)
+        task_config=dict(TINY, initial_deformation=deformation),
+        horizon_frames=8,
+        chunk_frames=4,
+        lift_frames=4,
+        observation=observation,
+        optim=OptimConfig(steps=2, replan_steps=1, restarts=2),
     )
     record = run_episode(config)
     s = record.summary
     assert s["executed_stages"] == s["stages"] and len(s["stages"]) >= 2
-    assert s["planner"] == "offline" and s["observation"] == "privileged"
+    assert s["planner"] == "offline" and s["observation"] == observation
     for key in ("success", "final_c_pos_m", "final_c_ori_deg", "iterations", "wall_time_s"):
         assert key in s
-    assert np.isfinite(s["final_c_pos_m"]) and s["iterations"] == 2
+    assert np.isfinite(s["final_c_pos_m"]) and s["iterations"] == 2 + 1
+    if observation == "camera":
+        assert s["initial_deformation"]["kind"] == "pinch_drag"
+        # t = 0, after the lift, after each executed chunk
+        assert [t["frame"] for t in s["tracking"]] == [0, 4, 8, 12]
+        assert all(t["observed_deformable_points"] >= 20 for t in s["tracking"])
+        assert all(t["surface_distance_m"] < SURFACE_TOLERANCE for t in s["tracking"])
+        assert np.isfinite(s["tracking_keypoint_error_max_m"])
+    else:
+        assert s["tracking"] == [] and s["tracking_keypoint_error_mean_m"] is None
 
 
 def test_user_meshes_by_path(tmp_path):

@@ -11,6 +11,11 @@ task_config: {}  # overrides of the task's DEFAULT_CONFIG (e.g. task_config.subt
 sim:
   backend: newton
 planner: offline
+observation:
+  mode: camera     # camera: the closed loop sees only depth-camera clouds + own poses | privileged
+  seed: 0          # sensor noise / subsampling
+  cameras: {}      # overrides of smdjax.observe.DEFAULT_CAMERA_CONFIG (intrinsics, views, depth_noise_std)
+  tracker: {}      # overrides of smdjax.tracking.TrackerConfig (iterations, w_edge, ...)
 sparse:
   num_rigid_keypoints: 40
   tau: 0.05

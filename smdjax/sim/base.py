@@ -118,6 +118,9 @@ class SceneSpec:
         cloth (peanuts); appended after the cloth particles, they collide with each other, the
         rigid body, the cloth and the ground.
       loose_radius: [m]; loose_mass: [kg] per loose particle.
+      initial_particle_q: ``(P_total, 3)`` [m] initial positions of all particles (cloth then
+        loose) when the world does not start at the rest shape (a random initial deformation);
+        ``None``: the cloth starts at ``cloth.vertices`` and loose particles at ``loose_particles``.
     """
 
     cloth: ClothSpec
@@ -137,11 +140,24 @@ class SceneSpec:
     loose_particles: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     loose_radius: float = 0.01
     loose_mass: float = 0.003
+    initial_particle_q: np.ndarray | None = None
 
     @property
     def num_particles(self) -> int:
         """Cloth particles followed by loose particles."""
         return self.cloth.num_particles + int(self.loose_particles.shape[0])
+
+    def initial_positions(self) -> np.ndarray:
+        """``(P_total, 3)`` [m] initial positions of all particles (see ``initial_particle_q``)."""
+        if self.initial_particle_q is not None:
+            q = np.asarray(self.initial_particle_q, np.float32)
+            if q.shape != (self.num_particles, 3):
+                raise ValueError(f"initial_particle_q must have shape ({self.num_particles}, 3), got {q.shape}")
+            return q
+        q = np.asarray(self.cloth.vertices, np.float32)
+        if self.loose_particles.shape[0]:
+            q = np.concatenate([q, np.asarray(self.loose_particles, np.float32)])
+        return q
 
     @property
     def substep_dt(self) -> float:

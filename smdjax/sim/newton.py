@@ -302,9 +302,7 @@ class NewtonRollout:
     _fn: object
 
     def initial_state(self) -> SimState:
-        q = np.asarray(self.scene.cloth.vertices, np.float32)
-        if self.scene.loose_particles.shape[0]:
-            q = np.concatenate([q, np.asarray(self.scene.loose_particles, np.float32)])
+        q = self.scene.initial_positions()
         q = np.broadcast_to(q, (self.num_worlds,) + q.shape)
         return SimState(jnp.asarray(q), jnp.zeros_like(jnp.asarray(q)))
 

@@ -1,0 +1,397 @@
+"""State estimation of the deformable from observed point clouds (the closed loop's eyes).
+
+The closed loop may use only what the depth cameras see (:mod:`smdjax.observe`) and the robots'
+own end-effector poses. The optimiser, however, rolls a *full* particle state forward through
+the simulator. This module closes that gap with a model-based observer:
+
+* **predict**: the belief (a particle state of the known cloth mesh) is advanced by the same
+  simulator with the commands that were actually executed (the robots know their own commands);
+* **correct**: the belief's particle positions are registered to the observed, segmented
+  deformable cloud by minimising
+
+      E(q) = w_data * mean_i rho(min_s |o_i - s(q)|^2)       observed point -> nearest surface sample
+           + w_model * mean_{s visible} rho(min_i |s(q) - o_i|^2) surface the cameras should see -> nearest point
+           + w_edge * mean_e ((|q_a - q_b| - L_e) / L_e)^2     the cloth does not stretch (rest lengths)
+           + w_prior * mean_p |q_p - q_prior_p|^2              stay near the prediction
+           + w_anchor * sum_k c_k |q_{a_k} - t_k|^2           optional keypoint matches (dense model)
+
+  by Adam over a fixed number of iterations inside one ``jax.lax.scan`` (nearest samples are
+  re-assigned every iteration: non-rigid ICP). ``s(q)`` are points on the cloth's triangles at
+  fixed barycentric coordinates; ``rho`` is a truncated quadratic so points of other objects that
+  leak through segmentation do not drag the cloth.
+
+The observed cloud is padded to ``max_points`` with a mask so one compiled program serves every
+frame. The deformable keypoints the optimiser needs are then rows of the belief (skeleton
+particles), and the tracking error against the simulator's ground truth is reported by the
+pipeline, never used by it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+# Barycentric coordinates of the surface samples on every triangle (centroid + three inner points).
+SAMPLE_BARYCENTRIC = np.array(
+    [[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]], np.float32
+)
+
+
+class TrackingError(RuntimeError):
+    """The observation cannot support a state estimate (for instance: no deformable points seen)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    """Static options of the observer.
+
+    Attributes:
+      iterations: Adam iterations per correction.
+      learning_rate: Adam step [m].
+      w_data, w_model, w_edge, w_prior, w_anchor: weights of the energy terms (see module docstring).
+        ``w_model`` is off by default: on the racket demonstration it reduced large in-plane
+        errors by only ~3% and added ~4 mm of error where the prediction was already right.
+        ``w_prior = 0.2``, ``w_edge = 0.5``: on the racket bag (full and 0.1 m cells) a correct
+        prediction moves by <= 0.5 mm, a 15 mm lift of the top layer is reduced to 3-5 mm
+        (weaker priors let the cloth slide in-plane by 2-4 cm, which the clouds cannot see).
+      tangential_weight: weight of the in-plane part of the residual (point-to-plane ICP is 0).
+      outlier_distance: observed points farther than this from the cloth surface [m] stop pulling
+        (truncated quadratic).
+      innovation_gate: [m] when the prediction's RMS residual to the cloud is below this (sensor
+        noise: 2 mm depth noise gives ~2.3 mm), the prediction is kept unchanged; 0 always corrects.
+      max_points: observed deformable points used per correction (random subset, seeded).
+      min_points: fewer observed deformable points than this raise :class:`TrackingError`.
+    """
+
+    iterations: int = 80
+    learning_rate: float = 0.002
+    w_data: float = 1.0
+    w_model: float = 0.0
+    w_edge: float = 0.5
+    w_prior: float = 0.2
+    w_anchor: float = 1.0
+    outlier_distance: float = 0.03
+    tangential_weight: float = 0.05
+    innovation_gate: float = 0.003
+    max_points: int = 1024
+    min_points: int = 20
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ClothModel:
+    """What the observer knows about the cloth: its mesh and rest edge lengths.
+
+    Attributes:
+      faces: ``(F, 3)`` int32 triangles.
+      edges: ``(E, 2)`` int32 particle pairs (mesh edges and seams).
+      rest_lengths: ``(E,)`` [m].
+    """
+
+    faces: np.ndarray
+    edges: np.ndarray
+    rest_lengths: np.ndarray
+
+    @classmethod
+    def from_cloth(cls, cloth) -> ClothModel:
+        """Build from a :class:`smdjax.sim.base.ClothSpec` (rest shape = its ``vertices``)."""
+        faces = np.asarray(cloth.faces, np.int32)
+        e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+        e = np.unique(np.sort(e, axis=1), axis=0)
+        seams = np.asarray(cloth.seams, np.int32).reshape(-1, 2)
+        if seams.size:
+            e = np.unique(np.concatenate([e, np.sort(seams, axis=1)]), axis=0)
+        v = np.asarray(cloth.vertices, np.float64)
+        rest = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+        keep = rest > 1e-9  # coincident stitched particles carry no length information
+        return cls(faces=faces, edges=e[keep].astype(np.int32), rest_lengths=rest[keep].astype(np.float32))
+
+
+@dataclasses.dataclass(frozen=True)
+class Correction:
+    """Result of one correction: ``positions (P, 3)`` [m] and diagnostics."""
+
+    positions: np.ndarray
+    num_observed: int
+    energy_before: float
+    energy_after: float
+    mean_surface_distance_m: float  # RMS observed point -> estimated surface [m], after the correction
+    prior_surface_distance_m: float  # the same for the prediction, before it
+    prediction_accepted: bool  # the prediction passed the innovation gate and was kept
+
+
+def _surface_samples(q: jax.Array, faces: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Samples ``(4F, 3)`` on the triangles and the unit normal ``(4F, 3)`` of each sample's triangle."""
+    tri = q[faces]  # (F, 3, 3)
+    samples = jnp.einsum("sk,fkd->fsd", jnp.asarray(SAMPLE_BARYCENTRIC), tri).reshape(-1, 3)
+    n = jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n = n / (jnp.linalg.norm(n, axis=-1, keepdims=True) + 1e-12)
+    return samples, jnp.repeat(n, SAMPLE_BARYCENTRIC.shape[0], axis=0)
+
+
+def _energy(
+    q, prior, obs, obs_mask, visible, anchors, anchor_targets, anchor_weights, model_arrays, cfg: TrackerConfig
+):
+    faces, edges, rest = model_arrays
+    samples, normals = _surface_samples(q, faces)
+    # |o|^2 - 2 o.s + |s|^2 as one matrix product: the (N, S) distance table is the hot spot
+    d2 = jnp.sum(obs**2, -1)[:, None] - 2.0 * obs @ samples.T + jnp.sum(samples**2, -1)[None]
+    # nearest-sample assignment is a discrete choice: the gradient flows through the chosen sample only
+    nearest = jax.lax.stop_gradient(jnp.argmin(d2, axis=1))
+    delta = obs - samples[nearest]
+    # point-to-plane residual (plus a little tangential pull): samples are ~1 cm apart, so a
+    # point-to-point residual would bias the surface towards the samples instead of the plane
+    normal = normals[nearest]
+    along = jnp.sum(delta * normal, axis=-1)
+    tangential = jnp.sum(delta**2, axis=-1) - along**2
+    r2 = along**2 + cfg.tangential_weight * tangential
+    r2 = jnp.minimum(r2, cfg.outlier_distance**2)
+    n = jnp.maximum(jnp.sum(obs_mask), 1.0)
+    data = jnp.sum(obs_mask * r2) / n
+    # model -> observation: samples on faces the cameras should see (rendered from the prior) must
+    # have an observed point nearby; this is what pins the in-plane position (the outline)
+    far = jnp.where(obs_mask[:, None] > 0, d2, jnp.inf)
+    back = jax.lax.stop_gradient(jnp.argmin(far, axis=0))
+    s2 = jnp.minimum(jnp.sum((samples - obs[back]) ** 2, axis=-1), cfg.outlier_distance**2)
+    sample_visible = jnp.repeat(visible, SAMPLE_BARYCENTRIC.shape[0])
+    model_term = jnp.sum(sample_visible * s2) / jnp.maximum(jnp.sum(sample_visible), 1.0)
+    lengths = jnp.linalg.norm(q[edges[:, 0]] - q[edges[:, 1]] + 1e-12, axis=-1)
+    edge = jnp.mean(((lengths - rest) / rest) ** 2)
+    prior_term = jnp.mean(jnp.sum((q - prior) ** 2, axis=-1))
+    anchor = jnp.sum(anchor_weights * jnp.sum((q[anchors] - anchor_targets) ** 2, axis=-1))
+    # edge strain is dimensionless: scale it by a squared length so all terms are in m^2
+    scale2 = jnp.mean(rest) ** 2
+    total = (
+        cfg.w_data * data
+        + cfg.w_model * model_term
+        + cfg.w_edge * scale2 * edge
+        + cfg.w_prior * prior_term
+        + cfg.w_anchor * anchor
+    )
+    return total, data
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _correct(prior, obs, obs_mask, visible, anchors, anchor_targets, anchor_weights, model_arrays, cfg: TrackerConfig):
+    opt = optax.adam(cfg.learning_rate)
+
+    def energy(q):
+        return _energy(q, prior, obs, obs_mask, visible, anchors, anchor_targets, anchor_weights, model_arrays, cfg)
+
+    def step(carry, _):
+        q, state = carry
+        (value, _), grad = jax.value_and_grad(energy, has_aux=True)(q)
+        updates, state = opt.update(grad, state, q)
+        return (optax.apply_updates(q, updates), state), value
+
+    _, data_prior = energy(prior)
+    (q, _), values = jax.lax.scan(step, (prior, opt.init(prior)), None, length=cfg.iterations)
+    final, data = energy(q)
+    return q, values[0], final, data, data_prior
+
+
+def correct(
+    prior_positions: np.ndarray,
+    observed_points: np.ndarray,
+    model: ClothModel,
+    config: TrackerConfig = TrackerConfig(),
+    rng: np.random.Generator | None = None,
+    anchors: np.ndarray | None = None,
+    anchor_targets: np.ndarray | None = None,
+    anchor_weights: np.ndarray | None = None,
+    visible_faces: np.ndarray | None = None,
+) -> Correction:
+    """Register the belief ``prior_positions (P, 3)`` [m] to ``observed_points (N, 3)`` [m].
+
+    Args:
+      prior_positions: predicted cloth particle positions (the belief before the correction).
+      observed_points: the segmented deformable cloud of this frame (world frame).
+      model: the cloth's mesh and rest lengths.
+      config: observer options.
+      rng: picks the ``max_points`` subset when more points are observed (seeded by the caller).
+      anchors, anchor_targets, anchor_weights: optional ``(K,)`` particle ids, ``(K, 3)`` [m]
+        matched positions (for instance from the dense model) and ``(K,)`` confidences in [0, 1].
+      visible_faces: ``(F,)`` bool, the faces the cameras should see on the prior (see
+        :func:`visible_faces`); ``None`` switches the model -> observation term off.
+
+    Returns:
+      A :class:`Correction`. Raises :class:`TrackingError` when fewer than ``config.min_points``
+      points are observed or the result is not finite.
+    """
+    obs = np.asarray(observed_points, np.float32).reshape(-1, 3)
+    obs = obs[np.all(np.isfinite(obs), axis=1)]
+    if obs.shape[0] < config.min_points:
+        raise TrackingError(
+            f"only {obs.shape[0]} deformable points observed (need {config.min_points}): "
+            "is the cloth out of view or fully occluded?"
+        )
+    if obs.shape[0] > config.max_points:
+        rng = rng or np.random.default_rng(0)
+        obs = obs[rng.choice(obs.shape[0], config.max_points, replace=False)]
+    n = obs.shape[0]
+    padded = np.zeros((config.max_points, 3), np.float32)
+    padded[:n] = obs
+    mask = np.zeros(config.max_points, np.float32)
+    mask[:n] = 1.0
+    if anchors is None or len(anchors) == 0:
+        anchors = np.zeros(1, np.int32)
+        anchor_targets = np.zeros((1, 3), np.float32)
+        anchor_weights = np.zeros(1, np.float32)
+    if visible_faces is None:
+        visible_faces = np.zeros(model.faces.shape[0], bool)
+    visible_faces = np.asarray(visible_faces, bool)
+    if visible_faces.shape != (model.faces.shape[0],):
+        raise ValueError(f"visible_faces must have shape ({model.faces.shape[0]},), got {visible_faces.shape}")
+    prior = jnp.asarray(prior_positions, jnp.float32)
+    arrays = (jnp.asarray(model.faces), jnp.asarray(model.edges), jnp.asarray(model.rest_lengths))
+    q, e0, e1, data, data_prior = _correct(
+        prior,
+        jnp.asarray(padded),
+        jnp.asarray(mask),
+        jnp.asarray(visible_faces, jnp.float32),
+        jnp.asarray(anchors, jnp.int32),
+        jnp.asarray(anchor_targets, jnp.float32),
+        jnp.asarray(anchor_weights, jnp.float32),
+        arrays,
+        config,
+    )
+    q = np.asarray(q)
+    if not np.all(np.isfinite(q)):
+        raise TrackingError("state estimate is not finite (diverged); lower tracker.learning_rate")
+    prior_distance = float(np.sqrt(max(float(data_prior), 0.0)))
+    # innovation gate: a prediction that already explains the cloud within the sensor noise is kept
+    # (re-fitting it would only move particles by noise and push the cloth out of equilibrium)
+    accepted = prior_distance <= config.innovation_gate
+    return Correction(
+        positions=np.asarray(prior_positions, np.float32) if accepted else q,
+        num_observed=int(n),
+        energy_before=float(e0),
+        energy_after=float(e0) if accepted else float(e1),
+        mean_surface_distance_m=prior_distance if accepted else float(np.sqrt(max(float(data), 0.0))),
+        prior_surface_distance_m=prior_distance,
+        prediction_accepted=bool(accepted),
+    )
+
+
+def visible_faces(cameras, cloth_positions: np.ndarray, faces: np.ndarray, occluders=()) -> np.ndarray:
+    """``(F,)`` bool: cloth faces hit by at least one camera pixel when the cloth is at
+    ``cloth_positions (P, 3)`` [m], with ``occluders`` (:class:`smdjax.observe.SceneMesh`, for instance
+    the rigid body at the robot's own pose) in front of it."""
+    from . import observe
+
+    cloth = observe.SceneMesh(
+        np.asarray(cloth_positions, np.float64), np.asarray(faces), observe.DEFORMABLE_ID, "belief"
+    )
+    meshes = [cloth, *occluders]
+    seen = np.zeros(len(faces), bool)
+    for cam in cameras:
+        r = observe.render(dataclasses.replace(cam, depth_noise_std=0.0), meshes)
+        hit = (r.mesh_index == 0) & (r.object_id == observe.DEFORMABLE_ID)
+        seen[np.unique(r.triangle_id[hit])] = True
+    return seen
+
+
+def fit_loose_particles(
+    prior_centres: np.ndarray, observed_points: np.ndarray, radius: float, iterations: int = 10
+) -> tuple[np.ndarray, np.ndarray]:
+    """Re-estimate loose spherical pieces (peanuts) from their observed surface points.
+
+    Each piece's centre starts at its predicted position ``prior_centres (L, 3)`` [m] and is moved by
+    Gauss-Newton on ``sum_i (|p_i - c| - radius)^2`` over the observed points ``(N, 3)`` within
+    ``2 * radius`` of the prediction. Pieces with fewer than 3 such points keep the prediction.
+
+    Returns:
+      ``(centres (L, 3) [m], observed (L,) bool)``: which pieces were corrected.
+    """
+    c = np.asarray(prior_centres, np.float64).copy()
+    pts = np.asarray(observed_points, np.float64).reshape(-1, 3)
+    if c.shape[0] == 0 or pts.shape[0] == 0:
+        return c, np.zeros(c.shape[0], bool)
+    near = np.linalg.norm(pts[None] - c[:, None], axis=-1) < 2.0 * radius  # (L, N), fixed at the prior
+    observed = near.sum(1) >= 3
+    for _ in range(iterations):
+        diff = c[:, None] - pts[None]  # (L, N, 3)
+        dist = np.linalg.norm(diff, axis=-1) + 1e-12
+        r = (dist - radius) * near
+        jac = diff / dist[..., None] * near[..., None]  # d|c - p| / dc
+        jtj = np.einsum("lni,lnj->lij", jac, jac) + 1e-9 * np.eye(3)
+        jtr = np.einsum("lni,ln->li", jac, r)
+        step = np.linalg.solve(jtj, jtr[..., None])[..., 0]
+        c = np.where(observed[:, None], c - step, c)
+    return c, observed
+
+
+@dataclasses.dataclass
+class Observer:
+    """The closed loop's view of one world: cameras + cloth model + seeded noise.
+
+    ``see(true_q, rigid_pose)`` renders the *simulated world* (the only place ground truth is read:
+    it stands in for the real cameras) and returns segmented clouds; ``estimate(prior_q, clouds,
+    rigid_pose, anchors...)`` turns the belief's prediction ``prior_q (P_total, 3)`` into a corrected
+    belief using those clouds only. Loose pieces (peanuts) are re-fitted as spheres.
+    """
+
+    scene: object
+    cameras: tuple
+    config: TrackerConfig
+    seed: int = 0
+
+    def __post_init__(self):
+        self.model = ClothModel.from_cloth(self.scene.cloth)
+        self.rng = np.random.default_rng(self.seed)
+
+    def see(self, true_q: np.ndarray, rigid_pose: np.ndarray) -> dict:
+        """Observe the world: ``{"deformable": (N, 3), "loose": (M, 3), "rigid": (K, 3)}`` [m]."""
+        from . import observe
+
+        obs = observe.observe(self.cameras, observe.scene_meshes(self.scene, true_q, rigid_pose), rng=self.rng)
+        return {
+            "deformable": obs.object_cloud(observe.DEFORMABLE_ID).points,
+            "loose": obs.object_cloud(observe.LOOSE_ID).points,
+            "rigid": obs.object_cloud(observe.RIGID_ID).points,
+        }
+
+    def estimate(
+        self,
+        prior_q: np.ndarray,
+        clouds: dict,
+        rigid_pose: np.ndarray,
+        anchors: np.ndarray | None = None,
+        anchor_targets: np.ndarray | None = None,
+        anchor_weights: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, dict]:
+        """Corrected belief ``(P_total, 3)`` [m] and diagnostics from the prediction and the clouds."""
+        from . import observe
+
+        n_cloth = self.scene.cloth.num_particles
+        prior_q = np.asarray(prior_q, np.float32)
+        rigid = observe.scene_meshes(self.scene, prior_q, rigid_pose)[0]  # own tool at the robot's own pose
+        visible = visible_faces(self.cameras, prior_q[:n_cloth], self.model.faces, occluders=[rigid])
+        corr = correct(
+            prior_q[:n_cloth],
+            clouds["deformable"],
+            self.model,
+            self.config,
+            rng=self.rng,
+            anchors=anchors,
+            anchor_targets=anchor_targets,
+            anchor_weights=anchor_weights,
+            visible_faces=visible,
+        )
+        q = prior_q.copy()
+        q[:n_cloth] = corr.positions
+        info = {
+            "observed_deformable_points": corr.num_observed,
+            "prior_surface_distance_m": corr.prior_surface_distance_m,
+            "surface_distance_m": corr.mean_surface_distance_m,
+            "prediction_accepted": corr.prediction_accepted,
+        }
+        if q.shape[0] > n_cloth:
+            loose, seen = fit_loose_particles(q[n_cloth:], clouds["loose"], float(self.scene.loose_radius))
+            q[n_cloth:] = loose
+            info["loose_pieces_observed"] = int(seen.sum())
+        return q, info

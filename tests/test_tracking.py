@@ -1,0 +1,132 @@
+"""The closed loop's observer: registration of a belief to observed clouds, sphere fits, visibility,
+and the random initial deformations it has to recover from."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import tiny_scene
+
+from smdjax import observe, tracking
+from smdjax.sim import get_backend
+from smdjax.tasks import get_task
+from smdjax.tasks.initial_state import apply_initial_deformation, deformation_options
+
+# The pocket's top layer is shifted up by this much in the prior [m].
+OUT_OF_PLANE_SHIFT = 0.015
+# Registration must remove at least this share of an out-of-plane error.
+MIN_ERROR_REDUCTION = 0.5
+# An exact prediction seen through noisy cameras must pass the innovation gate unchanged.
+SPHERE_TOLERANCE = 0.002  # [m], sphere centres from 1 mm-noise surface points
+NOISE_STD = 0.001  # [m]
+
+
+def _camera_cloud(scene, q, noise=0.0, seed=0):
+    cams = observe.cameras_from_config({"depth_noise_std": noise, "width": 128, "height": 96})
+    pose = np.array([5.0, 5.0, 5.0, 0, 0, 0, 1.0])  # the rigid body far out of view
+    obs = observe.observe(cams, observe.scene_meshes(scene, q, pose), rng=np.random.default_rng(seed))
+    return cams, obs.object_cloud(observe.DEFORMABLE_ID).points
+
+
+def test_exact_prediction_is_kept_by_the_innovation_gate():
+    scene = tiny_scene(grasp=False)
+    q = scene.initial_positions()
+    _, pts = _camera_cloud(scene, q, noise=0.002)
+    model = tracking.ClothModel.from_cloth(scene.cloth)
+    c = tracking.correct(q, pts, model)
+    assert c.prediction_accepted
+    np.testing.assert_array_equal(c.positions, q)
+    ungated = tracking.correct(q, pts, model, tracking.TrackerConfig(innovation_gate=0.0))
+    assert not ungated.prediction_accepted
+    # fitting noise moves particles by about the noise level, not more
+    assert np.linalg.norm(ungated.positions - q, axis=1).mean() < 0.004
+
+
+def test_registration_removes_out_of_plane_error():
+    scene = tiny_scene(grasp=False)
+    truth = scene.initial_positions()
+    top = truth[:, 2] > np.median(truth[:, 2])
+    prior = truth.copy()
+    prior[top, 2] += OUT_OF_PLANE_SHIFT
+    cams, pts = _camera_cloud(scene, truth)
+    model = tracking.ClothModel.from_cloth(scene.cloth)
+    vis = tracking.visible_faces(cams, prior, model.faces)
+    c = tracking.correct(prior, pts, model, visible_faces=vis)
+    before = np.linalg.norm(prior[top] - truth[top], axis=1).mean()
+    after = np.linalg.norm(c.positions[top] - truth[top], axis=1).mean()
+    assert not c.prediction_accepted
+    assert after < (1 - MIN_ERROR_REDUCTION) * before, (before, after)
+    assert c.energy_after < c.energy_before
+
+
+def test_anchors_pull_particles():
+    scene = tiny_scene(grasp=False)
+    q = scene.initial_positions()
+    _, pts = _camera_cloud(scene, q)
+    model = tracking.ClothModel.from_cloth(scene.cloth)
+    target = q[[0]] + np.array([[0.0, 0.0, 0.01]])
+    cfg = tracking.TrackerConfig(innovation_gate=0.0, w_anchor=10.0)
+    c = tracking.correct(q, pts, model, cfg, anchors=np.array([0]), anchor_targets=target, anchor_weights=np.ones(1))
+    free = tracking.correct(q, pts, model, dataclasses.replace(cfg, w_anchor=0.0))
+    assert np.linalg.norm(c.positions[0] - target[0]) < np.linalg.norm(free.positions[0] - target[0])
+
+
+def test_errors_are_clear():
+    scene = tiny_scene(grasp=False)
+    model = tracking.ClothModel.from_cloth(scene.cloth)
+    with pytest.raises(tracking.TrackingError, match="only 3 deformable points observed"):
+        tracking.correct(scene.initial_positions(), np.zeros((3, 3)), model)
+    with pytest.raises(ValueError, match="visible_faces must have shape"):
+        tracking.correct(scene.initial_positions(), np.random.default_rng(0).normal(size=(50, 3)), model,
+                         visible_faces=np.ones(3, bool))  # fmt: skip
+
+
+def test_visible_faces_respect_occluders():
+    scene = tiny_scene(grasp=False)
+    q = scene.initial_positions()
+    cams, _ = _camera_cloud(scene, q)
+    model = tracking.ClothModel.from_cloth(scene.cloth)
+    seen = tracking.visible_faces(cams, q, model.faces)
+    assert 0.2 < seen.mean() < 0.9  # the top layer, not the bottom one
+    lo, hi = q.min(0) - 0.4, q.max(0) + 0.4
+    lid = observe.SceneMesh(
+        np.array([[lo[0], lo[1], 0.04], [hi[0], lo[1], 0.04], [hi[0], hi[1], 0.04], [lo[0], hi[1], 0.04]]),
+        np.array([[0, 1, 2], [0, 2, 3]]),
+        observe.RIGID_ID,
+    )
+    hidden = tracking.visible_faces(cams, q, model.faces, occluders=[lid])
+    assert hidden.sum() == 0
+
+
+def test_fit_loose_particles_recovers_sphere_centres():
+    rng = np.random.default_rng(3)
+    radius = 0.01
+    centres = rng.uniform(-0.2, 0.2, (6, 3))
+    directions = rng.normal(size=(6, 40, 3))
+    directions[..., 2] = np.abs(directions[..., 2])  # only the upper caps are seen
+    directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+    pts = (centres[:, None] + radius * directions).reshape(-1, 3) + rng.normal(0, NOISE_STD, (240, 3))
+    prior = centres + rng.uniform(-0.006, 0.006, centres.shape)
+    prior[5] += 1.0  # this one is nowhere near its points: keeps the prediction
+    fit, seen = tracking.fit_loose_particles(prior, pts, radius)
+    assert seen[:5].all() and not seen[5]
+    assert np.abs(fit[:5] - centres[:5]).max() < SPHERE_TOLERANCE
+    np.testing.assert_array_equal(fit[5], prior[5])
+
+
+def test_initial_deformation_is_seeded_and_validated():
+    task = get_task("racket")
+    tiny = {"cell_size": 0.1}
+    inst = task.build(tiny, 0)
+    backend = get_backend("newton")
+    cfg = {"initial_deformation": {"kind": "pinch_drag", "move_frames": 4, "settle_frames": 6}}
+    a = apply_initial_deformation(inst, backend, cfg)
+    b = apply_initial_deformation(inst, backend, cfg)
+    np.testing.assert_array_equal(a.scene.initial_particle_q, b.scene.initial_particle_q)
+    assert a.extras["initial_deformation"]["mean_displacement_m"] > 0.003
+    assert inst.scene.initial_particle_q is None  # input unchanged
+    assert apply_initial_deformation(inst, backend, {"initial_deformation": {"kind": "none"}}) is inst
+    with pytest.raises(ValueError, match="initial_deformation.kind must be one of"):
+        deformation_options({"initial_deformation": {"kind": "shake"}})
+    rollout = backend.make_rollout(a.scene, 1, 1)
+    np.testing.assert_array_equal(np.asarray(rollout.initial_state().particle_q[0]), a.scene.initial_particle_q)
