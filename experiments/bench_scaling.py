@@ -75,7 +75,12 @@ def bench_train(n: int, args) -> dict:
     mesh = parallel.make_mesh(n)
     batch_size = args.per_device_batch * n
     stage = train.StageConfig(steps=1000, batch_size=batch_size)
-    loss_cfg = train.LossConfig()
+    # the paper's sample counts, capped for small clouds (top_k needs k <= points)
+    loss_cfg = train.LossConfig(
+        num_queries=min(128, args.points // 2),
+        num_negatives=min(150, args.points // 2),
+        c2f_num_hard=min(32, args.points // 4),
+    )
 
     def loss_fn(m, b, key, extra):
         return train.triplet_loss(m, b, key, loss_cfg, planar=False, with_c2f=True)

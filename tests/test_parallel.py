@@ -187,6 +187,43 @@ def test_sharded_restarts_match_one_device():
     assert result["restart0_history_diff"] < RESTART_LOSS_RTOL * result["loss_scale"]
 
 
+@pytest.mark.slow
+def test_jax_distributed_two_processes_match_one_process():
+    """A real 2-process jax.distributed job on localhost (2 CPU devices each, gloo collectives)."""
+    import socket
+
+    script = Path(__file__).with_name("parallel_distributed.py")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    base = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    for key in ("SMDJAX_NUM_PROCESSES", "JAX_NUM_PROCESSES", "SMDJAX_PROCESS_ID", "JAX_PROCESS_ID"):
+        base.pop(key, None)
+    job = dict(base, SMDJAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", SMDJAX_NUM_PROCESSES="2")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script)], env=dict(job, SMDJAX_PROCESS_ID=str(i)), stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True,
+        )
+        for i in range(2)
+    ]  # fmt: skip
+    outs = [p.communicate(timeout=SUBPROCESS_TIMEOUT) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-4000:]
+    results = [json.loads(out.strip().splitlines()[-1]) for out, _ in outs]
+    single = subprocess.run([sys.executable, str(script)], env=base, capture_output=True, text=True, timeout=600)
+    assert single.returncode == 0, single.stderr[-4000:]
+    ref = json.loads(single.stdout.strip().splitlines()[-1])
+    assert not ref["initialized"] and ref["global_devices"] == 2
+    assert sorted(r["process_id"] for r in results) == [0, 1]
+    for r in results:
+        assert r["initialized"] and r["num_processes"] == 2
+        assert r["global_devices"] == 4 and r["local_devices"] == 2
+        assert r["sum_squares"] == float(sum(i * i for i in range(8)))
+        np.testing.assert_allclose(r["losses"], ref["losses"], rtol=DENSE_LOSS_RTOL)
+        np.testing.assert_allclose(r["kernel"], ref["kernel"], atol=DENSE_PARAM_TOL)
+
+
 # ---------------------------------------------------------------------------------------------
 # Newton: one process per device (2 CPU processes here)
 # ---------------------------------------------------------------------------------------------
