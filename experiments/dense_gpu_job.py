@@ -45,6 +45,7 @@ def main():
     p.add_argument("--cache", type=Path, default=Path("/tmp/dense_cache"))
     p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 2))
     p.add_argument("--smoke", action="store_true", help="tiny data and a few steps (CPU check)")
+    p.add_argument("--skip-previous", action="store_true", help="do not evaluate the committed checkpoint")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("SMDJAX_DENSE_CACHE", str(args.cache))
@@ -83,7 +84,7 @@ def main():
     methods = {"xyz": "xyz"}
     for s in train_lib.STAGES:
         methods[s] = load_model(Path(out[s]))
-    if not args.smoke:
+    if not (args.smoke or args.skip_previous):
         methods["previous_committed"] = load_model(DEFAULT_CHECKPOINT)
     results = {}
     for name, dcfg in (("task", data_task), ("full", data_full)):

@@ -11,21 +11,22 @@ import pytest
 import smdjax.dense as dense
 from smdjax.dense import checkpoint, data, evaluate
 
-# A small set generated with a seed the checkpoint never saw (other objects and deformations).
+# A small set generated with a seed the checkpoint never saw (other objects and deformations), in
+# the task distribution the checkpoint is trained for (objects on the table seen by the task
+# cameras, docs/dense.md): the test splits only, so generation stays fast.
 EVAL_DATA = data.DataConfig(
     train_objects=1,
     novel_objects=1,
-    flat_per_object=3,
-    mild_per_object=1,
-    train_per_object=1,
-    test_per_object=2,
+    test_per_object=3,
     num_points=512,
     seed=2024,
+    train_level="task",
+    test_level="task",
+    bag_puff_range=(0.004, 0.05),
 )
 # The committed model must beat the xyz baseline by this margin (share within 5% of the diagonal)
-# on near-flat states in random in-plane rotations, seen through partial noisy views. On full 3D
-# deformations it does NOT beat the baseline (docs/dense.md): that is where the model is starved.
-MIN_MARGIN = 0.05
+# on held-out deformations of these unseen objects.
+MIN_MARGIN = 0.15
 
 
 @pytest.fixture(scope="module")
@@ -34,15 +35,26 @@ def model():
 
 
 @pytest.fixture(scope="module")
-def eval_set(tmp_path_factory):
-    return data.load_dataset(EVAL_DATA, tmp_path_factory.mktemp("dense_api") / "d", progress=False)
+def eval_set():
+    return {s: data.generate_split(EVAL_DATA, s, progress=False) for s in ("test_seen", "test_novel")}
 
 
 def test_committed_checkpoint_beats_xyz_baseline(model, eval_set):
-    flat = {"test_seen": eval_set["flat"], "test_novel": eval_set["test_novel"]}
-    r = evaluate.evaluate_methods({"xyz": "xyz", "model": model}, flat, progress=False)
-    assert r["model"]["seen"]["points"] > 100
-    assert r["model"]["seen"]["within"] > r["xyz"]["seen"]["within"] + MIN_MARGIN
+    r = evaluate.evaluate_methods({"xyz": "xyz", "model": model}, eval_set, progress=False)
+    assert r["model"]["seen"]["points"] > 300 and r["model"]["novel"]["points"] > 300
+    for split in ("seen", "novel"):
+        assert r["model"][split]["within"] > r["xyz"][split]["within"] + MIN_MARGIN, (split, r)
+
+
+def test_keypoint_tracker(model, eval_set):
+    s = eval_set["test_seen"]
+    ref, cur = s["points"][0][s["mask"][0]], s["points"][1][s["mask"][1]]
+    tracker = dense.KeypointTracker(model, ref, ref[[0, 5, 9]], refine_k=1)
+    positions, confidence = tracker(ref)
+    np.testing.assert_allclose(positions, ref[[0, 5, 9]], atol=1e-6)  # same cloud: the points themselves
+    res = dense.KeypointTracker(model, ref, ref[[0, 5, 9]])(cur)
+    assert res.positions.shape == (3, 3) and res.confidence.shape == (3,) and res.low_confidence.shape == (3,)
+    assert np.all(np.isfinite(res.positions)) and np.all(res.confidence <= 1.0 + 1e-5)
 
 
 def test_embed_match_track_transfer(model, eval_set):

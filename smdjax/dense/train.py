@@ -52,7 +52,9 @@ class StageConfig:
     learning_rate: float = 1e-3
     warmup_steps: int = 50
     weight_decay: float = 1e-4
-    max_seconds: float | None = None  # stop early after this much wall time (schedule not rescaled)
+    # Wall-time budget [s] (compilation included). When set, the step count is re-planned after the
+    # first timed steps so that the warm-up + cosine schedule ends within the budget.
+    max_seconds: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,12 +285,20 @@ def distill_batch_loss(
 # --------------------------------------------------------------------------------------------
 # Generic stage runner
 # --------------------------------------------------------------------------------------------
+def learning_rate(stage: StageConfig, step: int, total: int) -> float:
+    """Linear warm-up to ``stage.learning_rate`` then cosine decay to 0 at ``total`` steps."""
+    warm = max(1, stage.warmup_steps)
+    total = max(total, warm + 1)
+    if step < warm:
+        return stage.learning_rate * step / warm
+    frac = min(1.0, (step - warm) / (total - warm))
+    return stage.learning_rate * 0.5 * (1.0 + np.cos(np.pi * frac))
+
+
 def make_optimizer(stage: StageConfig) -> optax.GradientTransformation:
-    """AdamW with linear warm-up and cosine decay, gradients clipped to norm 1."""
-    schedule = optax.warmup_cosine_decay_schedule(
-        0.0, stage.learning_rate, max(1, stage.warmup_steps), max(stage.steps, stage.warmup_steps + 1)
-    )
-    return optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(schedule, weight_decay=stage.weight_decay))
+    """AdamW (learning rate injected per step, see :func:`learning_rate`), gradients clipped to norm 1."""
+    adamw = optax.inject_hyperparams(optax.adamw)(learning_rate=stage.learning_rate, weight_decay=stage.weight_decay)
+    return optax.chain(optax.clip_by_global_norm(1.0), adamw)
 
 
 def plot_losses(history: list[dict], path: Path, title: str) -> None:
@@ -346,11 +356,12 @@ def run_stage(
     opt_state = tx.init(params)
 
     @jax.jit
-    def step(params, opt_state, batch, key, extra):
+    def step(params, opt_state, batch, key, extra, lr):
         def f(p):
             return loss_fn(nnx.merge(graphdef, p), batch, key, extra)
 
         (loss, parts), grads = jax.value_and_grad(f, has_aux=True)(params)
+        opt_state[1].hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss, parts
 
@@ -374,22 +385,29 @@ def run_stage(
         bar = tqdm(range(start, stage.steps), desc=f"dense {name}", disable=not progress)
         acc: dict[str, list] = {}
         t_first = None
+        total = stage.steps
         for i in bar:
-            if stage.max_seconds is not None and time.time() - t0 > stage.max_seconds:
+            if i >= total or (stage.max_seconds is not None and time.time() - t0 > stage.max_seconds):
                 break
             batch = next_batch()
-            params, opt_state, loss, parts = step(params, opt_state, batch, jax.random.fold_in(root, i), extra)
+            lr = learning_rate(stage, i, total)
+            params, opt_state, loss, parts = step(params, opt_state, batch, jax.random.fold_in(root, i), extra, lr)
             if t_first is None:  # compilation + first step, excluded from the steps/s figure
                 jax.block_until_ready(loss)
                 t_first = time.time() - t0
+            if stage.max_seconds is not None and i - start == 20:  # re-plan the schedule to the budget
+                jax.block_until_ready(loss)
+                per_step = (time.time() - t0 - t_first) / 20
+                left = stage.max_seconds - (time.time() - t0)
+                total = int(min(stage.steps, i + 1 + max(0.0, 0.97 * left / max(per_step, 1e-9))))
             for k, v in {"total": loss, **parts}.items():
                 acc.setdefault(k, []).append(v)
-            if (i + 1) % log_every == 0 or i + 1 == stage.steps:
+            if (i + 1) % log_every == 0 or i + 1 == total:
                 row = {"step": i + 1, **{k: float(np.mean(jax.device_get(v))) for k, v in acc.items()}}
                 acc = {}
                 history.append(row)
                 bar.set_postfix(loss=f"{row['total']:.3f}")
-            if (i + 1) % checkpoint_every == 0 and i + 1 < stage.steps:
+            if (i + 1) % checkpoint_every == 0 and i + 1 < total:
                 manager.save(i + 1, args=ocp.args.StandardSave({"params": params, "opt_state": opt_state}))
                 history_path.write_text(json.dumps(history))
         manager.wait_until_finished()
@@ -399,7 +417,7 @@ def run_stage(
         plot_losses(history, stage_dir / "loss.png", f"dense {name}")
     steps_done = history[-1]["step"] if history else start
     seconds = time.time() - t0
-    meta = {"stage": name, "steps": steps_done, "seconds": seconds, **(metadata or {})}
+    meta = {"stage": name, "steps": steps_done, "planned_steps": total, "seconds": seconds, **(metadata or {})}
     if t_first is not None and steps_done - start > 1:
         meta["first_step_seconds"] = t_first
         meta["steps_per_second"] = (steps_done - start - 1) / max(seconds - t_first, 1e-9)

@@ -35,9 +35,9 @@ train:
     occluder_prob: 0.5
   teacher_network: {preset: small, canonical_frame: false}
   student_network: {preset: small, canonical_frame: false}
-  teacher: {steps: 1500, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 80}
-  distill: {steps: 800, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 50}
-  finetune: {steps: 4000, batch_size: 8, learning_rate: 0.001, warmup_steps: 100, max_seconds: 220}
+  teacher: {steps: 1500, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 40}
+  distill: {steps: 800, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 25}
+  finetune: {steps: 4000, batch_size: 8, learning_rate: 0.001, warmup_steps: 100, max_seconds: 150}
   loss:
     temperature: 0.1
     num_queries: 128
