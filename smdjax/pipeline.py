@@ -107,6 +107,13 @@ def _log_tracking(log: list, belief_q: np.ndarray, world_q: np.ndarray, keypoint
     """Tracking error [m] of the belief against the simulator's truth (reported, never used): over
     all particles and over the deformable keypoints of C_sparse (``keypoints`` particle ids)."""
     err = np.linalg.norm(np.asarray(belief_q) - np.asarray(world_q), axis=-1)
+    info = dict(info)
+    dense = info.pop("dense_positions", None)
+    if dense is not None:
+        dense_err = np.linalg.norm(dense - np.asarray(world_q)[keypoints], axis=-1)
+        info.update(
+            dense_keypoint_mean_error_m=float(dense_err.mean()), dense_keypoint_max_error_m=float(dense_err.max())
+        )
     log.append(
         {
             **info,
@@ -127,7 +134,9 @@ def _first_belief(observer, scene, world: SimState, pose, log: list, keypoints) 
     if scene.loose_particles.shape[0]:
         prior = np.concatenate([prior, np.asarray(scene.loose_particles, np.float32)])
     world_q = np.asarray(world.particle_q[0])
-    q, info = observer.estimate(prior, observer.see(world_q, pose), pose)
+    clouds = observer.see(world_q, pose)
+    q, info = observer.estimate(prior, clouds, pose)
+    observer.start_dense(clouds, keypoints, q)
     _log_tracking(log, q, world_q, keypoints, {"frame": 0, **info})
     q = jnp.asarray(q)[None]
     return SimState(q, jnp.zeros_like(q))
@@ -407,6 +416,11 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
         else None,
         tracking_keypoint_error_max_m=float(np.max([t["keypoint_max_error_m"] for t in tracking_log]))
         if tracking_log
+        else None,
+        dense_tracking_keypoint_error_mean_m=float(
+            np.mean([t["dense_keypoint_mean_error_m"] for t in tracking_log if "dense_keypoint_mean_error_m" in t])
+        )
+        if any("dense_keypoint_mean_error_m" in t for t in tracking_log)
         else None,
         tau_m=corr.tau,
         wall_time_s=time.perf_counter() - t_start,

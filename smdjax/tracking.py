@@ -66,6 +66,11 @@ class TrackerConfig:
         noise: 2 mm depth noise gives ~2.3 mm), the prediction is kept unchanged; 0 always corrects.
       max_points: observed deformable points used per correction (random subset, seeded).
       min_points: fewer observed deformable points than this raise :class:`TrackingError`.
+      dense: what the dense model (:mod:`smdjax.dense`, committed checkpoint) does in the closed
+        loop: ``"off"``; ``"report"`` (default) tracks the C_sparse deformable keypoints from the
+        first observed cloud into each new one and reports its error, without using it;
+        ``"anchor"`` also pulls the belief's keypoint particles towards the confident matches.
+      w_dense: anchor weight of a dense match (times its confidence) in ``"anchor"`` mode.
     """
 
     iterations: int = 80
@@ -80,6 +85,8 @@ class TrackerConfig:
     innovation_gate: float = 0.003
     max_points: int = 1024
     min_points: int = 20
+    dense: str = "report"
+    w_dense: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -341,8 +348,30 @@ class Observer:
     seed: int = 0
 
     def __post_init__(self):
+        if self.config.dense not in ("off", "report", "anchor"):
+            raise ValueError(f"tracker.dense must be 'off', 'report' or 'anchor', got {self.config.dense!r}")
         self.model = ClothModel.from_cloth(self.scene.cloth)
         self.rng = np.random.default_rng(self.seed)
+        self.dense_tracker = None
+        self.dense_particles = np.zeros(0, np.int32)
+        self.dense_visible = np.zeros(0, bool)
+
+    def start_dense(self, clouds: dict, keypoint_particles: np.ndarray, belief_q: np.ndarray) -> None:
+        """Embed the first observed deformable cloud with the keypoints' belief positions on it.
+
+        Only keypoints on faces the cameras see at that moment can anchor the belief later (a hidden
+        keypoint's embedding is the visible surface's above it)."""
+        if self.config.dense == "off":
+            return
+        from .dense import KeypointTracker, load_model
+
+        self.dense_particles = np.asarray(keypoint_particles, np.int32)
+        n_cloth = self.scene.cloth.num_particles
+        seen = visible_faces(self.cameras, belief_q[:n_cloth], self.model.faces)
+        on_seen = np.zeros(n_cloth, bool)
+        on_seen[self.model.faces[seen].ravel()] = True
+        self.dense_visible = on_seen[self.dense_particles]
+        self.dense_tracker = KeypointTracker(load_model(), clouds["deformable"], belief_q[self.dense_particles])
 
     def see(self, true_q: np.ndarray, rigid_pose: np.ndarray) -> dict:
         """Observe the world: ``{"deformable": (N, 3), "loose": (M, 3), "rigid": (K, 3)}`` [m]."""
@@ -369,6 +398,22 @@ class Observer:
 
         n_cloth = self.scene.cloth.num_particles
         prior_q = np.asarray(prior_q, np.float32)
+        dense_info = {}
+        if self.dense_tracker is not None:
+            match = self.dense_tracker(clouds["deformable"])
+            dense_info = {
+                "dense_positions": np.asarray(match.positions),
+                "dense_low_confidence": int(match.low_confidence.sum()),
+            }
+            if self.config.dense == "anchor":
+                weights = (
+                    self.config.w_dense * np.clip(match.confidence, 0, 1) * (~match.low_confidence) * self.dense_visible
+                )
+                anchors = np.concatenate([np.zeros(0, np.int32) if anchors is None else anchors, self.dense_particles])
+                anchor_targets = np.concatenate(
+                    [np.zeros((0, 3)) if anchor_targets is None else anchor_targets, match.positions]
+                )
+                anchor_weights = np.concatenate([np.zeros(0) if anchor_weights is None else anchor_weights, weights])
         rigid = observe.scene_meshes(self.scene, prior_q, rigid_pose)[0]  # own tool at the robot's own pose
         visible = visible_faces(self.cameras, prior_q[:n_cloth], self.model.faces, occluders=[rigid])
         corr = correct(
@@ -389,6 +434,7 @@ class Observer:
             "prior_surface_distance_m": corr.prior_surface_distance_m,
             "surface_distance_m": corr.mean_surface_distance_m,
             "prediction_accepted": corr.prediction_accepted,
+            **dense_info,
         }
         if q.shape[0] > n_cloth:
             loose, seen = fit_loose_particles(q[n_cloth:], clouds["loose"], float(self.scene.loose_radius))
