@@ -7,7 +7,7 @@ task: racket
 seed: 0          # execution instance (task.seed)
 demo:
   seed: 0        # demonstration instance; differs from seed for one-shot transfer
-task_config: {}  # overrides of the task's DEFAULT_CONFIG (e.g. task_config.subtype=badminton)
+task_config: {}  # overrides of the task's DEFAULT_CONFIG (add with a leading +, e.g. +task_config.subtype=badminton)
 sim:
   backend: newton
 planner: offline

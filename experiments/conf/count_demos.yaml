@@ -6,7 +6,7 @@ task: racket
 seeds: 20
 first_seed: 0
 backend: newton
-task_config: {}   # e.g. task_config.initial_deformation.kind=none
+task_config: {}   # e.g. +task_config.initial_deformation.kind=none
 output_dir: outputs
 hydra:
   run:
