@@ -53,6 +53,7 @@ def main():
     p.add_argument("--checkpoint", default="default")
     p.add_argument("--refine-k", type=int, nargs="*", default=[1, 8])
     p.add_argument("--output", type=Path, default=None)
+    p.add_argument("--no-hidden-offset", action="store_true", help="put hidden keypoints on the visible surface")
     args = p.parse_args()
     from smdjax.dense import KeypointTracker, load_model
 
@@ -66,7 +67,7 @@ def main():
     obs_frames = [observe_frame(roll, f, 0) for f in frames]
     out = {"rollout": str(args.rollout), "reference": str(args.transfer or args.rollout), "points": []}
     for k in args.refine_k:
-        tracker = KeypointTracker(model, ref_pts, ref_kp, refine_k=k)
+        tracker = KeypointTracker(model, ref_pts, ref_kp, refine_k=k, hidden_offset=not args.no_hidden_offset)
         errs, vis, static, lower, conf, times = [], [], [], [], [], []
         for f in frames:
             pts, true_pts = obs_frames[f]
@@ -84,6 +85,8 @@ def main():
         later = slice(1, None)
         row = {
             "refine_k": k,
+            "hidden_offset": not args.no_hidden_offset,
+            "hidden_in_reference": int(tracker.hidden.sum()),
             "mean_error_m": float(e[later].mean()),
             "median_error_m": float(np.median(e[later])),
             "mean_error_visible_m": float(e[later][v[later]].mean()),

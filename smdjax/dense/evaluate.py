@@ -185,8 +185,13 @@ def evaluate_run(
     max_pairs: int | None = None,
     progress: bool = True,
     speed: bool = False,
+    levels: tuple[str, ...] | list[str] | None = None,
 ) -> dict:
     """Entry point of ``experiments/eval_dense.py``.
+
+    ``levels``: also evaluate on the test splits regenerated at these deformation levels (for
+    instance ``["full"]``: the same objects in free 3D deformations and arbitrary poses), reported
+    under ``"<level>"`` in the returned dict (the run's own test sets under ``"run"``).
 
     Evaluates the xyz baseline and the ``teacher``, ``distill`` and ``finetune`` models of a run
     (those present), plus ``checkpoint`` as ``committed`` (``"default"``: the packaged checkpoint;
@@ -216,8 +221,19 @@ def evaluate_run(
     if ckpt_path is not None:
         methods["committed"] = load_model(ckpt_path)
     results = evaluate_methods(methods, dataset, max_pairs=max_pairs, progress=progress)
+    print(f"== test sets of the run (level {data_cfg.test_level!r})")
     print(results_table(results))
-    extra = {"run_dir": str(run_dir), "data": data_cfg.to_dict()}
+    extra = {"run_dir": str(run_dir), "data": data_cfg.to_dict(), "levels": {}}
+    for level in levels or ():
+        import dataclasses
+
+        from smdjax.dense.data import generate_split
+
+        cfg_l = dataclasses.replace(data_cfg, train_level=level, test_level=level)
+        ds_l = {s: generate_split(cfg_l, s, progress) for s in ("test_seen", "test_novel")}
+        extra["levels"][level] = evaluate_methods(methods, ds_l, max_pairs=max_pairs, progress=progress)
+        print(f"== test sets at level {level!r}")
+        print(results_table(extra["levels"][level]))
     if speed:
         model = methods.get("committed") or methods.get("finetune")
         extra["speed"] = {

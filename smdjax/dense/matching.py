@@ -260,7 +260,10 @@ class KeypointTracker:
     = 1: the best point itself). Keypoints need not be cloud points: their embeddings are
     interpolated from the 3 nearest reference points, so a keypoint that is hidden in the
     reference view (the bottom layer of a bag seen from above) takes the embedding of the
-    visible surface above it, and is tracked to that surface.
+    visible surface above it. With ``hidden_offset`` such a keypoint (farther than ``hidden_tol``
+    [m] from every reference point) keeps its offset from its nearest reference point: it is
+    tracked as "that surface point's match + the offset" (the bottom layer stays under the top
+    one) instead of being put on the visible surface.
     """
 
     def __init__(
@@ -273,6 +276,8 @@ class KeypointTracker:
         threshold: float = LOW_CONFIDENCE_THRESHOLD,
         cycle_tol: float = CYCLE_TOLERANCE,
         warn: bool = False,
+        hidden_offset: bool = True,
+        hidden_tol: float = 0.015,
     ):
         self.model = model
         self.reference_points = np.asarray(reference_points, np.float32)
@@ -288,6 +293,12 @@ class KeypointTracker:
         self.refine_k, self.refine_temperature = int(refine_k), float(refine_temperature)
         self.threshold, self.cycle_tol, self.warn = threshold, cycle_tol, warn
         self._diag = float(np.linalg.norm(np.ptp(self.reference_points, axis=0)))
+        d = np.linalg.norm(self.reference_keypoints[:, None, :] - self.reference_points[None, :, :], axis=-1)
+        nearest = np.argmin(d, axis=1)
+        self.hidden = d[np.arange(nearest.size), nearest] > hidden_tol
+        self.offset = np.zeros_like(self.reference_keypoints)
+        if hidden_offset:
+            self.offset[self.hidden] = (self.reference_keypoints - self.reference_points[nearest])[self.hidden]
 
     def __call__(self, current_points) -> KeypointMatch:
         pts = np.asarray(current_points, np.float32)
@@ -299,7 +310,7 @@ class KeypointTracker:
         cycle = np.linalg.norm(self.reference_points[back] - self.reference_keypoints, axis=-1).astype(np.float32)
         low = (score < self.threshold) | (cycle > self.cycle_tol * self._diag)
         result = KeypointMatch(
-            positions=_refine(pts, scores, idx, self.refine_k, self.refine_temperature),
+            positions=_refine(pts, scores, idx, self.refine_k, self.refine_temperature) + self.offset,
             confidence=score,
             indices=idx,
             cycle_error=cycle,
