@@ -185,7 +185,7 @@ def check_divisible(size: int, mesh: Mesh, what: str = "batch", axis_name: str =
     if size % n:
         raise ValueError(
             f"{what} size {size} is not divisible by the {n} devices of mesh axis {axis_name!r}; "
-            f"use a multiple of {n} (for instance {n * max(1, -(-size // n))})"
+            f"use a multiple of {n} (the next one up is {n * max(1, -(-size // n))})"
         )
     return size // n
 
@@ -385,16 +385,18 @@ class ShardedRollout:
         self._fn = shard_over_batch(lambda s, p, g: per_device(s, p, g), mesh, (True, True, True), axis_name)
 
     def initial_state(self):
-        """The scene's initial state for all ``B`` worlds, split over the mesh."""
+        """The scene's initial state for all ``B`` worlds ``(B, P, 3)``, split over the mesh (jit-able)."""
+        import jax.numpy as jnp
+
         from .sim.base import SimState
 
         s = self.per_device.initial_state()
         n = mesh_size(self.mesh, self.axis_name)
         full = SimState(
-            particle_q=np.concatenate([np.asarray(s.particle_q)] * n),
-            particle_qd=np.concatenate([np.asarray(s.particle_qd)] * n),
+            particle_q=jnp.concatenate([jnp.asarray(s.particle_q)] * n),
+            particle_qd=jnp.concatenate([jnp.asarray(s.particle_qd)] * n),
         )
-        return shard_batch(full, self.mesh, 0, self.axis_name)
+        return jax.lax.with_sharding_constraint(full, batch_sharding(self.mesh, 3, 0, self.axis_name))
 
     def __call__(self, state, rigid_poses, grasp_targets):
         b = self.num_worlds

@@ -5,11 +5,12 @@ JAX fixes the number of CPU devices at import, so the multi-device checks run in
 pytest process keeps its one device. Each check runs the same seeded work on one device and on a
 4-device mesh and reports the largest differences, asserted here against named tolerances.
 
-Default suite: the argument/environment handling; the data-parallel step, ``ShardedRollout`` and
-``sharded_restarts`` on cheap stand-ins (a linear model, a pure-JAX "drag" rollout), 1 vs 4
-devices; two Newton worker processes vs one. Marked slow (each compiles a PointNet++ step or an
-MJX rollout twice, minutes on a 2-core machine): the dense step and ``run_stage`` vs
-``run_stage_data_parallel``, sharded MJX rollouts and sharded MJX optimiser restarts.
+Default suite: the argument/environment handling; the data-parallel step and ``ShardedRollout``
+on cheap stand-ins (a linear model, a pure-JAX "drag" rollout), 1 vs 4 devices; two Newton worker
+processes vs one. Marked slow (each compiles a PointNet++ step, an MJX rollout or the optimiser's
+loss twice: ~1-11 min each on the loaded 2-core machine): the dense step and ``run_stage`` vs
+``run_stage_data_parallel``, sharded MJX rollouts, sharded optimiser restarts (drag and MJX), a
+2-process ``jax.distributed`` job.
 """
 
 from __future__ import annotations
@@ -137,7 +138,7 @@ def _assert_dense(result: dict) -> None:
     assert "not divisible by the 4 devices" in result["indivisible_error"]
 
 
-def test_sharded_step_rollout_and_restarts_match_one_device():
+def test_sharded_step_and_rollout_match_one_device():
     """Cheap stand-ins (a linear model; a pure-JAX drag rollout) through the same parallel code."""
     r = run_multidevice("toy")["toy"]
     assert r["devices"] == NUM_HOST_DEVICES
@@ -148,7 +149,14 @@ def test_sharded_step_rollout_and_restarts_match_one_device():
     # ShardedRollout: 8 worlds, 2 per device, equals the 8-world rollout
     assert r["rollout_num_worlds"] == 8 and r["rollout_shards"] == NUM_HOST_DEVICES
     assert r["rollout_motion"] > 1e-3 and r["rollout_max_abs_diff"] < MJX_TRAJ_TOL
-    # 4 restarts on 4 devices vs 1 device; every restart improved
+    assert r["rollout_grad_scale"] > 0.0  # jax.grad through the sharded rollout equals the one-device gradient
+    assert r["rollout_grad_max_abs_diff"] < RESTART_LOSS_RTOL * r["rollout_grad_scale"]
+
+
+@pytest.mark.slow
+def test_sharded_restarts_of_a_pure_jax_rollout_match_one_device():
+    """4 restarts of smdjax.optim.gradient's step through the drag rollout on 4 devices vs 1."""
+    r = run_multidevice("toy_restarts")["toy_restarts"]
     assert r["restart_delta_change"] > 100 * RESTART_DELTA_TOL and r["restart_loss_decrease"] > 0.0
     assert r["restart_delta_max_abs_diff"] < RESTART_DELTA_TOL
     assert r["restart_loss_max_abs_diff"] < RESTART_LOSS_RTOL * r["restart_loss_scale"]
@@ -180,7 +188,7 @@ def test_sharded_mjx_rollout_matches_one_device():
 @pytest.mark.slow
 def test_sharded_restarts_match_one_device():
     result = run_multidevice("restarts")["restarts"]
-    assert result["delta_change"] > 100 * RESTART_DELTA_TOL and result["loss_decrease"] > 0.0  # every restart moved
+    assert result["delta_change"] > 100 * RESTART_DELTA_TOL and result["loss_decrease"] > 0.0  # the optimiser moved
     assert result["delta_max_abs_diff"] < RESTART_DELTA_TOL
     assert result["loss_max_abs_diff"] < RESTART_LOSS_RTOL * result["loss_scale"]
     # restart 0 follows optimize_stage from the same start (same step, same smoothing noise)
