@@ -286,7 +286,7 @@ def run_stage_data_parallel(
         stage,
         workdir,
         seed,
-        replicated_extra,
+        extra=replicated_extra,
         **run_stage_kwargs,
     )
 
