@@ -1,6 +1,10 @@
 """Rollout throughput of the simulation backends, side by side, against batch size.
 
     python experiments/bench_backends.py --backends mjx,newton --batch 1,8,64 --resolution 6
+    python experiments/bench_backends.py --backends mjx:newton,mjx:cg,newton --batch 1,64
+
+A backend entry ``mjx:SOLVER`` runs the MJX backend with that constraint solver (``newton``, ``cg``
+or ``auto``); plain ``mjx`` uses the backend's default (``auto``).
 
 For every backend and batch size ``B`` it builds one rollout of :func:`smdjax.sim.mjx.patch_scene`
 (``resolution^2`` cloth particles, a capsule tool pressing and sliding over the patch, one grasped
@@ -10,7 +14,8 @@ gradient of a scalar loss with respect to the tool poses) and reports the median
 * ``rollouts/s`` = B / t  (one rollout = one world over ``--frames`` frames),
 * ``particle-substeps/s`` = B * P * frames * substeps / t.
 
-The last table gives, for every batch size, newton/mjx ratios from this same run. ``--bandwidth``
+The last table gives, for every batch size, newton/mjx ratios from this same run (one column per
+MJX entry). ``--bandwidth``
 also measures the device's copy bandwidth (a large device-to-device copy, read + write bytes) and
 reports the fraction of it the best MJX run reaches, counting as bytes moved one read and one write
 of the MJX ``Data`` per world-substep (a lower bound of what a step touches). A backend that
@@ -25,6 +30,7 @@ import platform
 import statistics
 import sys
 import time
+import traceback
 
 import jax
 import jax.numpy as jnp
@@ -78,8 +84,17 @@ def data_bytes(rollout) -> int:
     return int(sum(np.asarray(leaf).nbytes for leaf in jax.tree_util.tree_leaves(rollout.data0)))
 
 
-def bench_one(backend_name: str, scene, batch: int, frames: int, repeats: int, grad: bool) -> dict:
-    backend = get_backend(backend_name)
+def parse_backend(entry: str) -> tuple[str, dict]:
+    """``"mjx:cg"`` -> ``("mjx", {"solver": "cg"})``; ``"newton"`` -> ``("newton", {})``."""
+    name, _, solver = entry.partition(":")
+    if solver and name != "mjx":
+        raise ValueError(f"only MJX takes a solver suffix, got {entry!r}")
+    return name, ({"solver": solver} if solver else {})
+
+
+def bench_one(label: str, scene, batch: int, frames: int, repeats: int, grad: bool) -> dict:
+    backend_name, options = parse_backend(label)
+    backend = get_backend(backend_name, **options)
     t0 = time.perf_counter()
     rollout = backend.make_rollout(scene, batch, frames)
     state = rollout.initial_state()
@@ -91,7 +106,7 @@ def bench_one(backend_name: str, scene, batch: int, frames: int, repeats: int, g
     traj = np.asarray(fwd())
     work = batch * scene.num_particles * frames * scene.substeps
     row = {
-        "backend": backend_name,
+        "backend": label,
         "batch": batch,
         "particles": scene.num_particles,
         "frames": frames,
@@ -104,7 +119,11 @@ def bench_one(backend_name: str, scene, batch: int, frames: int, repeats: int, g
         "mean_final_z_m": float(traj[:, -1, :, 2].mean()),
     }
     if backend_name == "mjx":
+        from smdjax.sim import mjx as smd_mjx
+
         row["data_bytes_per_world"] = data_bytes(rollout)
+        row["solver"] = smd_mjx.solver_for(scene, rollout.options)
+        row["contacts"] = int(rollout.data0._impl.ncon)
     if grad:
         loss = lambda p: jnp.mean(rollout(state, p, targets)[1][:, -1, :, 2])
         g = jax.jit(jax.grad(loss))
@@ -128,6 +147,9 @@ def main(argv=None) -> int:
     parser.add_argument("--grad", action="store_true", help="also time the gradient")
     parser.add_argument("--bandwidth", action="store_true", help="measure copy bandwidth")
     parser.add_argument("--out", default="", help="JSON output path")
+    parser.add_argument(
+        "--time-budget", type=float, default=0.0, help="per backend [s]: skip larger batches once exceeded (0: none)"
+    )
     args = parser.parse_args(argv)
 
     scene = patch_scene(resolution=args.resolution, substeps=args.substeps)
@@ -137,16 +159,25 @@ def main(argv=None) -> int:
         "jax": jax.__version__,
         "host": platform.node(),
         "cpu_count": __import__("os").cpu_count(),
+        "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
     }
     print(f"# device {info['device']}, jax {info['jax']}, scene {args.resolution}x{args.resolution} patch")
     rows, skipped = [], {}
     for name in args.backends.split(","):
+        t_backend = time.perf_counter()
         for batch in [int(b) for b in args.batch.split(",")]:
+            if args.time_budget and time.perf_counter() - t_backend > args.time_budget:
+                print(
+                    f"# {name}: B={batch} and larger skipped (time budget {args.time_budget:.0f} s spent)", flush=True
+                )
+                skipped.setdefault(f"{name} B>={batch}", "time budget")
+                break
             try:
                 row = bench_one(name, scene, batch, args.frames, args.repeats, args.grad)
-            except (ImportError, ModuleNotFoundError, NotImplementedError) as err:
+            except Exception as err:  # report and go on: one backend failing must not hide the others
                 skipped[name] = f"{type(err).__name__}: {err}"
                 print(f"# {name}: skipped ({skipped[name]})", flush=True)
+                traceback.print_exc(limit=4)
                 break
             rows.append(row)
             extra = f", grad {row['grad_rollouts_per_s']:.3g} rollouts/s" if args.grad else ""
@@ -158,33 +189,38 @@ def main(argv=None) -> int:
             )
     if args.bandwidth:
         info["copy_bandwidth_Bps"] = copy_bandwidth()
-        mjx_rows = [r for r in rows if r["backend"] == "mjx"]
+        mjx_rows = [r for r in rows if r["backend"].startswith("mjx")]
         if mjx_rows:
             best = max(mjx_rows, key=lambda r: r["particle_substeps_per_s"])
             world_substeps_per_s = best["particle_substeps_per_s"] / best["particles"]
             moved = 2.0 * best["data_bytes_per_world"] * world_substeps_per_s
             info["mjx_best_bandwidth_fraction"] = moved / info["copy_bandwidth_Bps"]
             info["mjx_best_bytes_per_s_lower_bound"] = moved
+            info["mjx_best_run"] = f"{best['backend']} B={best['batch']}"
         print(
             f"# copy bandwidth {info['copy_bandwidth_Bps'] / 1e9:.0f} GB/s; MJX best run moves >= "
             f"{info.get('mjx_best_bytes_per_s_lower_bound', 0) / 1e9:.3g} GB/s "
             f"({100 * info.get('mjx_best_bandwidth_fraction', 0):.3g}% of it)"
         )
 
-    print(
-        "\n| B | mjx rollouts/s | newton rollouts/s | newton/mjx "
-        "| mjx particle-substeps/s | newton particle-substeps/s |"
+    labels = list(dict.fromkeys(r["backend"] for r in rows))
+    mjx_labels = [label for label in labels if label.startswith("mjx")]
+    ratio_cols = [f"newton/{label}" for label in mjx_labels] if "newton" in labels else []
+    head = (
+        [f"{label} rollouts/s" for label in labels] + ratio_cols + [f"{label} particle-substeps/s" for label in labels]
     )
-    print("|---|---|---|---|---|---|")
+    print("\n| B | " + " | ".join(head) + " |")
+    print("|---" * (len(head) + 1) + "|")
     by = {(r["backend"], r["batch"]): r for r in rows}
     for batch in sorted({r["batch"] for r in rows}):
-        m, n = by.get(("mjx", batch)), by.get(("newton", batch))
         fmt = lambda r, k: f"{r[k]:.3g}" if r else "-"
-        ratio = f"{n['rollouts_per_s'] / m['rollouts_per_s']:.3g}" if m and n else "-"
-        print(
-            f"| {batch} | {fmt(m, 'rollouts_per_s')} | {fmt(n, 'rollouts_per_s')} | {ratio} | "
-            f"{fmt(m, 'particle_substeps_per_s')} | {fmt(n, 'particle_substeps_per_s')} |"
-        )
+        cells = [fmt(by.get((label, batch)), "rollouts_per_s") for label in labels]
+        n = by.get(("newton", batch))
+        for label in mjx_labels if ratio_cols else []:
+            m = by.get((label, batch))
+            cells.append(f"{n['rollouts_per_s'] / m['rollouts_per_s']:.3g}" if m and n else "-")
+        cells += [fmt(by.get((label, batch)), "particle_substeps_per_s") for label in labels]
+        print(f"| {batch} | " + " | ".join(cells) + " |")
     if args.out:
         with open(args.out, "w") as fh:
             json.dump({"info": info, "args": vars(args), "rows": rows, "skipped": skipped}, fh, indent=1)

@@ -5,8 +5,9 @@
 Parts (each guarded: one that cannot run is reported with its reason and skipped):
 
 * ``costs``: :func:`smdjax.costs.keypoint_cost` over ``--cost-batch`` keypoint sets (vmapped).
-* ``optim``: iterations of the lead's waypoint optimiser (:func:`smdjax.optim.gradient.make_stage_step`)
-  through the MJX rollout of :func:`smdjax.sim.mjx.patch_scene`, ``--restarts`` worlds.
+* ``optim``: iterations of the lead's waypoint optimiser (:func:`smdjax.optim.gradient.optimize_stage`)
+  through the MJX rollout of :func:`smdjax.sim.mjx.patch_scene`, for every ``--restarts`` world count
+  (comma-separated: time per iteration against batch); ``--reachability`` adds the arm term.
 * ``dense``: ``smdjax.dense.embed`` of the committed checkpoint on a ``--points``-point cloud (if the
   package has no ``embed``, the forward pass of ``smdjax.dense.network.make_network()``).
 
@@ -36,6 +37,11 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def _printed(row: dict) -> dict:
+    print("  ", json.dumps(row), flush=True)
+    return row
+
+
 def bench_costs(batch: int, repeats: int) -> dict:
     from smdjax import costs
 
@@ -52,7 +58,7 @@ def bench_costs(batch: int, repeats: int) -> dict:
     return {"batch": batch, "cost_s": t_f, "cost_grad_s": t_g, "cost_evals_per_s": batch / t_f}
 
 
-def bench_optim(restarts: int, resolution: int, frames: int, iterations: int) -> dict:
+def bench_optim(restarts: int, resolution: int, frames: int, iterations: int, reachability: bool = False) -> dict:
     from smdjax.optim.gradient import KeypointProblem, OptimConfig, make_stage_step, optimize_stage
     from smdjax.sim import get_backend
     from smdjax.sim.mjx import patch_scene
@@ -68,7 +74,7 @@ def bench_optim(restarts: int, resolution: int, frames: int, iterations: int) ->
         plane_order=np.array([0, 1, 2], np.int32),
         table_points=np.array([[0.0, 0.0, -0.015]], np.float32),
     )
-    config = OptimConfig(steps=iterations, restarts=restarts)
+    config = OptimConfig(steps=iterations, restarts=restarts, reachability=reachability)
     k = config.num_waypoints
     start = np.asarray([0.0, 0.0, 0.06, 0, 0, 0, 1], np.float32)
     reference = np.tile(np.asarray([0.0, 0.0, 0.03, 0, 0, 0, 1], np.float32), (k, 1))
@@ -83,11 +89,13 @@ def bench_optim(restarts: int, resolution: int, frames: int, iterations: int) ->
     losses = np.nanmin(np.asarray(second.loss_history).reshape(iterations, -1), axis=-1)
     return {
         "restarts": restarts,
+        "reachability": reachability,
         "particles": scene.num_particles,
         "frames": frames,
         "substeps": scene.substeps,
         "compile_s": compile_s,
         "iteration_s": second.wall_time / iterations,
+        "world_iterations_per_s": restarts * iterations / second.wall_time,
         "loss_first": float(losses[0]),
         "loss_last": float(losses[-1]),
     }
@@ -122,7 +130,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--parts", default="costs,optim,dense")
     parser.add_argument("--cost-batch", type=int, default=65536)
-    parser.add_argument("--restarts", type=int, default=8)
+    parser.add_argument("--restarts", default="8", help="comma-separated world counts of the optim part")
+    parser.add_argument("--reachability", action="store_true", help="optim part with optim.reachability on")
     parser.add_argument("--resolution", type=int, default=5)
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--iterations", type=int, default=5)
@@ -131,11 +140,19 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="")
     args = parser.parse_args(argv)
     device = jax.devices()[0]
-    result = {"device": f"{device.platform}:{device.device_kind}", "jax": jax.__version__, "parts": {}}
+    result = {
+        "device": f"{device.platform}:{device.device_kind}",
+        "jax": jax.__version__,
+        "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+        "parts": {},
+    }
     print(f"# device {result['device']}, jax {result['jax']}", flush=True)
     runners = {
         "costs": lambda: bench_costs(args.cost_batch, args.repeats),
-        "optim": lambda: bench_optim(args.restarts, args.resolution, args.frames, args.iterations),
+        "optim": lambda: [
+            _printed(bench_optim(int(b), args.resolution, args.frames, args.iterations, args.reachability))
+            for b in args.restarts.split(",")
+        ],
         "dense": lambda: bench_dense(args.points, args.repeats),
     }
     for part in args.parts.split(","):

@@ -287,3 +287,108 @@ def reachability_cost(ee_poses: jax.Array, arm_base_pose: jax.Array) -> jax.Arra
     best = jnp.argmin(cost_all, axis=1)
     q_best = jax.lax.stop_gradient(jnp.take_along_axis(q_all, best[:, None, None], axis=1)[:, 0])
     return _cost_at(q_best, target).reshape(batch)
+
+
+# ---------------------------------------------------------------------------------------------
+# The arm in a task scene: where it stands, how it holds the rigid body, what it could not reach
+# ---------------------------------------------------------------------------------------------
+#: TCP frame in the rigid body's frame ``(7,)`` (xyzw): the gripper holds the body at its origin
+#: with the approach axis (TCP z) along the body's -z (a top grasp: rotation pi about x).
+TCP_IN_RIGID = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+#: Default arm base: on the table, this far [m] beside the deformable's bounding box (along -y),
+#: facing +y (:func:`default_arm_base_pose`).
+ARM_BASE_STANDOFF = 0.25
+#: :func:`reachability_report` pads the pose count to a multiple of this (one compilation per bucket).
+REPORT_BUCKET = 64
+
+
+def default_arm_base_pose(scene) -> np.ndarray:
+    """Default world pose ``(7,)`` of the arm base for a :class:`~smdjax.sim.base.SceneSpec`.
+
+    On the table plane (``scene.ground_height``), at the x-centre of the deformable's bounding
+    box, :data:`ARM_BASE_STANDOFF` [m] beyond its -y edge, yawed +pi/2 so the arm faces the scene
+    (+y). A static function of the scene (numpy), so it is a constant inside ``jit``.
+    """
+    vertices = np.asarray(scene.cloth.vertices, np.float64).reshape(-1, 3)
+    lo, hi = vertices.min(0), vertices.max(0)
+    x = 0.5 * (lo[0] + hi[0])
+    y = lo[1] - ARM_BASE_STANDOFF
+    yaw = 0.5 * np.pi
+    return np.array([x, y, scene.ground_height, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], np.float32)
+
+
+def resolve_arm_base_pose(arm_base_pose, scene) -> np.ndarray:
+    """``arm_base_pose`` ``(7,)`` as a float32 array, or :func:`default_arm_base_pose` of ``scene`` if ``None``."""
+    if arm_base_pose is None:
+        return default_arm_base_pose(scene)
+    pose = np.asarray(arm_base_pose, np.float32).reshape(-1)
+    if pose.shape != (7,):
+        raise ValueError(f"arm_base_pose must be 7 numbers [px, py, pz, qx, qy, qz, qw], got shape {pose.shape}")
+    norm = np.linalg.norm(pose[3:])
+    if not np.isfinite(norm) or norm < 1e-6:
+        raise ValueError(f"arm_base_pose has no valid quaternion: {pose[3:].tolist()}")
+    pose[3:] /= norm
+    return pose
+
+
+def tcp_poses(rigid_poses: jax.Array, tcp_in_rigid=TCP_IN_RIGID) -> jax.Array:
+    """World TCP poses ``(..., 7)`` of the gripper holding the rigid body at ``rigid_poses (..., 7)``."""
+    rigid_poses = jnp.asarray(rigid_poses, jnp.float32)
+    offset = jnp.broadcast_to(jnp.asarray(tcp_in_rigid, rigid_poses.dtype), rigid_poses.shape)
+    return geometry.pose_compose(rigid_poses, offset)
+
+
+@jax.jit
+def _report_arrays(ee_poses: jax.Array, arm_base_pose: jax.Array):
+    """IK from every seed of :data:`IK_SEEDS`; the best seed per pose: ``(q, residual, limit_penalty)``."""
+    target = _to_base(ee_poses, arm_base_pose)
+    seeds = jnp.asarray(IK_SEEDS, target.dtype)
+    ns, n = seeds.shape[0], target.shape[0]
+    q_all = jax.vmap(_ik_one)(jnp.repeat(target, ns, axis=0), jnp.tile(seeds, (n, 1))).reshape(n, ns, 7)
+    cost_all = _cost_at(q_all, target[:, None])
+    best = jnp.argmin(cost_all, axis=1)
+    q = jnp.take_along_axis(q_all, best[:, None, None], axis=1)[:, 0]
+    return q, _residual_norms(q, target), limit_penalty(q)
+
+
+def reachability_report(ee_poses, arm_base_pose, tcp_in_rigid=None) -> dict:
+    """Which of a sequence of end-effector poses the arm cannot reach (for the episode record).
+
+    Args:
+      ee_poses: ``(T, 7)`` world TCP poses (or rigid-body poses, with ``tcp_in_rigid``).
+      arm_base_pose: ``(7,)`` world pose of the arm base (:func:`resolve_arm_base_pose`).
+      tcp_in_rigid: ``None`` if ``ee_poses`` are TCP poses; else the TCP in the rigid body frame
+        (e.g. :data:`TCP_IN_RIGID`) and ``ee_poses`` are the rigid body's poses.
+
+    Returns:
+      A JSON-serialisable dict: ``reachable`` (bool, every pose reached), ``unreachable_frames``
+      (list of int), ``num_frames``, ``max_position_residual_m``, ``max_rotation_residual_rad``,
+      ``max_limit_penalty`` (of :func:`limit_penalty`, 0 well inside the limits),
+      ``arm_base_pose`` (list) and the tolerances used (:data:`REACH_POSITION_TOL`,
+      :data:`REACH_ROTATION_TOL`). IK: :func:`solve_ik` from every seed of :data:`IK_SEEDS`,
+      the best kept.
+    """
+    poses = np.asarray(ee_poses, np.float32).reshape(-1, 7)
+    if tcp_in_rigid is not None:
+        poses = np.asarray(tcp_poses(poses, tcp_in_rigid))
+    if arm_base_pose is None:
+        raise ValueError("reachability_report: arm_base_pose is required (see resolve_arm_base_pose)")
+    base = resolve_arm_base_pose(arm_base_pose, None)
+    # pad to a multiple of REPORT_BUCKET poses (repeating the last) so episodes of different
+    # lengths share a compilation
+    n = poses.shape[0]
+    padded = np.concatenate([poses, np.repeat(poses[-1:], (-n) % REPORT_BUCKET, axis=0)]) if n else poses
+    arrays = _report_arrays(jnp.asarray(padded), jnp.asarray(base)) if n else (np.zeros((0, 7)),) * 3
+    _, residual, penalty = (np.asarray(a)[:n] for a in arrays)
+    ok = (residual[:, 0] < REACH_POSITION_TOL) & (residual[:, 1] < REACH_ROTATION_TOL)
+    return {
+        "reachable": bool(ok.all()),
+        "unreachable_frames": [int(i) for i in np.flatnonzero(~ok)],
+        "num_frames": int(poses.shape[0]),
+        "max_position_residual_m": float(residual[:, 0].max()) if len(poses) else 0.0,
+        "max_rotation_residual_rad": float(residual[:, 1].max()) if len(poses) else 0.0,
+        "max_limit_penalty": float(penalty.max()) if len(poses) else 0.0,
+        "arm_base_pose": [float(v) for v in base],
+        "position_tolerance_m": REACH_POSITION_TOL,
+        "rotation_tolerance_rad": REACH_ROTATION_TOL,
+    }

@@ -36,6 +36,9 @@ PUSH_DISTANCE = 0.02  # [m]
 CLOTH_RESTING_TOL = 0.002  # untouched cloth particles (world 1), every frame from PRESS_FRAME on
 CLOTH_PRESSED_TOL = 0.003  # pressed cloth particles at PRESS_FRAME (contact models differ)
 SPHERE_REST_TOL = 0.002  # height of the dropped sphere once it has landed
+#: Frame from which the dropped sphere rests in both engines (measured: Newton's penalty ground contact,
+#: damping ratio c / (2 sqrt(k m)) = 0.23, bounces once, ~4 mm, and has settled by frame 8; MJX does not bounce).
+SPHERE_SETTLED_FRAME = 9
 SPHERE_PUSH_TOL = 0.004  # x of the pushed sphere at the end (friction models differ)
 GRASP_TOL = 0.005  # grasped corner vs its target
 #: Newton gradient check in float32: central-difference step [m] and relative tolerance.
@@ -106,21 +109,48 @@ def test_cloth_pressed_by_kinematic_body_agrees(scene, mjx_traj, newton_cloth):
         assert np.abs(traj[:, :, grasped] - scene.cloth.vertices[grasped]).max() < GRASP_TOL
 
 
+def _newton_loose_traj(scene, num_worlds: int) -> np.ndarray:
+    rollout = get_backend("newton").make_rollout(scene, num_worlds, NUM_FRAMES)
+    poses = tool_poses([0.0, 0.04][:num_worlds], jnp.float32)
+    targets = grasp_targets(scene, jnp.float32)[:num_worlds]
+    return np.asarray(rollout(rollout.initial_state(), poses, targets)[1])
+
+
 @needs_newton
 def test_dropped_and_pushed_sphere_agrees(scene, mjx_traj):
-    rollout = get_backend("newton").make_rollout(scene, NUM_WORLDS, NUM_FRAMES)
-    poses, targets = tool_poses([0.0, 0.04], jnp.float32), grasp_targets(scene, jnp.float32)
-    newton_traj = np.asarray(rollout(rollout.initial_state(), poses, targets)[1])
-    # MJX: the sphere fell and rests on the ground in both worlds; world 0 pushed it, world 1 did not
-    np.testing.assert_allclose(mjx_traj[:, PRESS_FRAME, 9, 2], scene.loose_radius, atol=SPHERE_REST_TOL)
-    if not np.all(np.isfinite(newton_traj)):
-        pytest.xfail(
-            "Newton backend returns NaN as soon as the scene has loose particles (smdjax/sim/newton.py keeps "
-            "model.particle_grid for particle-particle contact but never builds it)"
-        )
-    np.testing.assert_allclose(newton_traj[:, PRESS_FRAME, 9, 2], scene.loose_radius, atol=SPHERE_REST_TOL)
+    # Newton side one world per rollout: with loose particles, several Newton worlds share one
+    # particle-particle hash grid and sit at the same place, so coincident particles of different
+    # worlds "collide" (test_newton_worlds_with_loose_particles_are_independent below).
+    newton_traj = np.concatenate([_newton_loose_traj_world(scene, w) for w in range(NUM_WORLDS)], axis=0)
+    assert np.all(np.isfinite(newton_traj))
+    # both engines: the sphere fell and rests on the ground in both worlds
+    for traj in (mjx_traj, newton_traj):
+        np.testing.assert_allclose(traj[:, SPHERE_SETTLED_FRAME:, 9, 2], scene.loose_radius, atol=SPHERE_REST_TOL)
+    # world 0 pushed it along +x by about the same distance, world 1 did not
     np.testing.assert_allclose(mjx_traj[:, -1, 9, 0], newton_traj[:, -1, 9, 0], atol=SPHERE_PUSH_TOL)
-    np.testing.assert_allclose(mjx_traj[:, :, :9], newton_traj[:, :, :9], atol=CLOTH_PRESSED_TOL)
+    # the cloth beside it as in the cloth-only scene (during the slide the engines' frictional drag on
+    # the pressed cloth differs by up to ~3.5 mm, so the pressed world is compared at the press)
+    np.testing.assert_allclose(mjx_traj[0, PRESS_FRAME, :9], newton_traj[0, PRESS_FRAME, :9], atol=CLOTH_PRESSED_TOL)
+    np.testing.assert_allclose(mjx_traj[1, PRESS_FRAME:, :9], newton_traj[1, PRESS_FRAME:, :9], atol=CLOTH_RESTING_TOL)
+
+
+def _newton_loose_traj_world(scene, world: int) -> np.ndarray:
+    """World ``world`` of the two-world motion, run alone (one Newton world)."""
+    rollout = get_backend("newton").make_rollout(scene, 1, NUM_FRAMES)
+    poses = tool_poses([0.0, 0.04], jnp.float32)[world : world + 1]
+    targets = grasp_targets(scene, jnp.float32)[world : world + 1]
+    return np.asarray(rollout(rollout.initial_state(), poses, targets)[1])
+
+
+@needs_newton
+@pytest.mark.xfail(
+    strict=True,
+    reason="Newton backend: with loose particles, worlds overlap in Newton's shared particle-particle "
+    "hash grid (SolverSemiImplicit, no per-world filter): coincident particles of different worlds give "
+    "NaN from the first frame when B > 1 (B = 1 is finite). Reported to the lead (issue 5 notes).",
+)
+def test_newton_worlds_with_loose_particles_are_independent(scene):
+    assert np.all(np.isfinite(_newton_loose_traj(scene, NUM_WORLDS)))
 
 
 @needs_newton

@@ -13,6 +13,8 @@ Loss per world (all terms jit-compiled JAX):
                                            k_d = tracked deformable keypoints from the rollout)
   + w_smooth sum_k |delta_k - delta_{k-1}|^2  (smooth, short motions)
   + w_table sum relu(z_min - z(k_r))^2       (keep the rigid body above the table)
+  + w_reach sum_k reach(TCP(waypoint_k))     (only with ``reachability=True``: the arm's IK
+                                              residual and joint-limit cost, ``smdjax.arm``)
 
 The loss landscape through frictional cloth contact is rough at millimetre scale (gradients are
 exact but locally erratic), so the optimiser follows a *smoothed* gradient: the ``B`` worlds of one
@@ -35,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import costs, geometry
+from .. import arm, costs, geometry
 from ..sim.base import Rollout, SimState
 
 
@@ -68,6 +70,25 @@ class OptimConfig:
     # First guess of the waypoints: "kabsch" (pose aligning the rigid C_sparse keypoints with the
     # deformable ones, reached along a geodesic) or "stay" (all waypoints at the current pose).
     initial_guess: str = "stay"
+    # Differentiable reachability of robot B's arm (``smdjax.arm.reachability_cost``): the TCP
+    # poses of the K waypoints (rigid pose composed with ``tcp_in_rigid``) must be reachable by a
+    # Panda-like arm standing at ``arm_base_pose`` (7 numbers, world frame; ``None``: the default
+    # placement ``smdjax.arm.default_arm_base_pose(scene)`` beside the deformable). The cost is 1
+    # per (1 cm)^2 of IK position residual, (0.1 rad)^2 of rotation residual, and near a joint limit.
+    reachability: bool = False
+    w_reach: float = 0.01
+    arm_base_pose: tuple[float, ...] | None = None
+    tcp_in_rigid: tuple[float, ...] = arm.TCP_IN_RIGID
+
+    def __post_init__(self):
+        # command-line lists become tuples (the config stays hashable)
+        for name in ("arm_base_pose", "tcp_in_rigid"):
+            value = getattr(self, name)
+            if value is not None:
+                value = tuple(float(v) for v in value)
+                if len(value) != 7:
+                    raise ValueError(f"optim.{name} must be 7 numbers [px, py, pz, qx, qy, qz, qw], got {value}")
+                object.__setattr__(self, name, value)
 
 
 @jax.tree_util.register_dataclass
@@ -137,8 +158,28 @@ def stage_loss(
     low = geometry.transform_points(waypoints, jnp.asarray(problem.table_points)[None])[..., 2]
     table = jnp.sum(jax.nn.relu(config.table_clearance - low) ** 2, axis=(1, 2))
     per_world_loss = cost + config.w_smooth * smooth + config.w_table * table
-    terms = dict(terms, loss=per_world_loss, smooth=smooth, table=table)
+    terms = dict(terms, smooth=smooth, table=table)
+    if config.reachability:
+        reach = reachability_term(waypoints, rollout.scene, config)
+        per_world_loss = per_world_loss + config.w_reach * reach
+        terms["reach"] = reach
+    terms["loss"] = per_world_loss
     return jnp.sum(per_world_loss), terms
+
+
+def reachability_term(waypoints: jax.Array, scene, config: OptimConfig) -> jax.Array:
+    """Per-world arm reachability cost ``(B,)`` of rigid-body ``waypoints (B, K, 7)`` (summed over K).
+
+    The arm base is ``config.arm_base_pose`` or, if ``None``, ``smdjax.arm.default_arm_base_pose(scene)``
+    (a constant of the static scene, so the jitted step compiles once per rollout).
+    """
+    base = jnp.asarray(arm.resolve_arm_base_pose(config.arm_base_pose, scene))
+    tcp = arm.tcp_poses(waypoints, config.tcp_in_rigid)
+    return jnp.sum(_reachability_cost(tcp, base), axis=-1)
+
+
+#: ``smdjax.arm.reachability_cost`` compiled on its own when ``stage_loss`` runs outside ``jit``.
+_reachability_cost = jax.jit(arm.reachability_cost)
 
 
 @dataclasses.dataclass(frozen=True)

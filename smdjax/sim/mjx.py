@@ -57,6 +57,11 @@ from .base import SceneSpec, SimState, SimulationError
 MAX_PARTICLES = 256
 #: Most candidate contact pairs (MJX has no broadphase: every allowed pair is evaluated).
 MAX_CONTACT_PAIRS = 4096
+#: ``solver="auto"`` uses Newton up to this many dofs and CG beyond (see :func:`solver_for`).
+AUTO_NEWTON_MAX_DOFS = 120
+#: Default contact cap (:func:`default_max_contact_points`): contacts per particle, and the least cap.
+CONTACTS_PER_PARTICLE = 1.5
+MIN_CONTACT_POINTS = 64
 #: Seam tendon stiffness relative to ``cloth.stretch_stiffness`` (as the Newton backend).
 SEAM_STIFFNESS_FACTOR = 4.0
 #: Damping of the grasp spring as a fraction of critical damping ``2 sqrt(k m)`` (as the Newton backend).
@@ -81,7 +86,8 @@ class MjxOptions:
     """Static (hashable) options of the MJX backend.
 
     Attributes:
-      solver: ``"newton"`` or ``"cg"`` (MuJoCo constraint solver).
+      solver: ``"newton"``, ``"cg"`` (MuJoCo constraint solver) or ``"auto"`` (:func:`solver_for`:
+        Newton up to :data:`AUTO_NEWTON_MAX_DOFS` dofs, CG beyond).
       solver_iterations: fixed solver iteration count (reverse mode needs it fixed).
       ls_iterations: line-search iterations per solver iteration.
       contact_solref: ``None`` to derive it from the scene (:func:`contact_solref`), else a MuJoCo ``solref``
@@ -92,9 +98,16 @@ class MjxOptions:
       checkpoint: wrap each substep in ``jax.checkpoint`` (reverse-mode memory O(F * substeps)).
       solver_early_exit: keep MJX's solver tolerance test (see :func:`smdjax.sim.mjx_solver.solve`;
         off by default so gradients match finite differences).
+      max_contact_points: MJX's ``max_contact_points`` (an MJCF ``<numeric>``): after the collision
+        functions, only this many contacts (the most penetrating) enter the constraint solver.
+        ``None``: :func:`default_max_contact_points` of the scene; ``0``: no cap (every candidate pair
+        is a constraint row). The solver's cost grows with the contact count (dense ``nefc x nv``
+        Jacobian, ``nv x nv`` Hessian), and in a resting scene most candidate pairs are far apart.
+      max_geom_pairs: MJX's ``max_geom_pairs``: per geom-type group only the pairs whose bounding
+        spheres are nearest are collided (a top-k broadphase). ``None`` or ``0``: no cap.
     """
 
-    solver: str = "newton"
+    solver: str = "auto"
     solver_iterations: int = 8
     ls_iterations: int = 8
     contact_solref: tuple[float, float] | None = None
@@ -104,6 +117,8 @@ class MjxOptions:
     max_contact_pairs: int = MAX_CONTACT_PAIRS
     checkpoint: bool = True
     solver_early_exit: bool = False
+    max_contact_points: int | None = None
+    max_geom_pairs: int | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -194,6 +209,44 @@ def contact_solref(scene: SceneSpec, mass: float) -> tuple[float, float]:
     return timeconst, dampratio
 
 
+def solver_for(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
+    """The constraint solver used for ``scene``: ``options.solver`` unless it is ``"auto"``.
+
+    ``"auto"``: Newton for at most :data:`AUTO_NEWTON_MAX_DOFS` dofs (3 per particle), CG beyond.
+    Measured on the peanuts bag (98 particles, 294 dofs, 98 contacts, 8 iterations, 2 CPU cores
+    shared with other jobs): Newton ~124 ms a substep, CG ~14 ms (Newton forms and factorises the
+    dense ``nv x nv`` Hessian each iteration; CG needs only Jacobian products).
+    """
+    solver = options.solver.lower()
+    if solver == "auto":
+        return "newton" if 3 * scene.num_particles <= AUTO_NEWTON_MAX_DOFS else "cg"
+    if solver not in ("newton", "cg"):
+        raise ValueError(f"MJX backend: solver must be 'newton', 'cg' or 'auto', not {options.solver!r}")
+    return solver
+
+
+def default_max_contact_points(scene: SceneSpec) -> int:
+    """Contacts kept for the solver when :attr:`MjxOptions.max_contact_points` is ``None``.
+
+    ``CONTACTS_PER_PARTICLE`` per particle (at least :data:`MIN_CONTACT_POINTS`), never more than the
+    candidate pairs: a particle resting on the table and touched by the tool and a neighbour has
+    a few contacts; a cap the scene cannot exceed costs nothing (the same rows as no cap).
+    """
+    cap = max(MIN_CONTACT_POINTS, int(np.ceil(CONTACTS_PER_PARTICLE * scene.num_particles)))
+    return min(cap, contact_pair_count(scene))
+
+
+def contact_limit(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> int | None:
+    """The ``max_contact_points`` written into the model (``None``: no cap)."""
+    if options.max_contact_points is None:
+        cap = default_max_contact_points(scene)
+    else:
+        cap = int(options.max_contact_points)
+    if cap <= 0 or cap >= contact_pair_count(scene):
+        return None
+    return cap
+
+
 def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
     """MJCF text of one world of ``scene`` (see module docstring for the mapping)."""
     check_scene_size(scene, options)
@@ -213,7 +266,7 @@ def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
         '  <compiler angle="radian" autolimits="true"/>',
         f'  <option timestep="{scene.substep_dt:.9g}" gravity="0 0 {-scene.gravity:.9g}" '
         f'iterations="{options.solver_iterations}" ls_iterations="{options.ls_iterations}" '
-        f'solver="{options.solver.capitalize() if options.solver != "cg" else "CG"}" '
+        f'solver="{"CG" if solver_for(scene, options) == "cg" else "Newton"}" '
         f'cone="{options.cone}" integrator="{options.integrator}">',
         '    <flag eulerdamp="disable"/>',
         "  </option>",
@@ -265,6 +318,13 @@ def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
                 f'<site site="p{a}_s"/><site site="p{b}_s"/></spatial>'
             )
         lines.append("  </tendon>")
+    cap = contact_limit(scene, options)
+    numerics = {"max_contact_points": cap, "max_geom_pairs": options.max_geom_pairs or None}
+    numerics = {k: v for k, v in numerics.items() if v is not None}
+    if numerics:
+        lines.append("  <custom>")
+        lines += [f'    <numeric name="{k}" data="{int(v)}"/>' for k, v in numerics.items()]
+        lines.append("  </custom>")
     lines.append("</mujoco>")
     return "\n".join(lines)
 
