@@ -21,7 +21,15 @@ def main(cfg) -> None:
     task_config = OmegaConf.to_container(cfg.task_config, resolve=True)
     bar = tqdm(total=int(cfg.seeds), desc=f"{cfg.task} demonstrations")
 
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"demos-{cfg.task}.json"
+    done: list = []
+
     def progress(row):
+        # written after every seed, so an interrupted sweep keeps what it measured
+        done.append(row)
+        path.with_suffix(".partial.json").write_text(json.dumps(done, indent=2, default=str))
         bar.update(1)
         bar.set_postfix_str(f"seed {row['seed']}: {'ok' if row['success'] else 'FAIL'}")
 
@@ -31,12 +39,9 @@ def main(cfg) -> None:
         task_config, progress,
     )  # fmt: skip
     bar.close()
-    out = Path(cfg.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
     ok = sum(r["success"] for r in rows)
     record = {"task": cfg.task, "task_config": task_config, "successes": ok, "seeds": len(rows), "rows": rows}
     record["wall_time_s"] = time.perf_counter() - t0
-    path = out / f"demos-{cfg.task}.json"
     path.write_text(json.dumps(record, indent=2, default=str))
     print(f"{cfg.task}: {ok}/{len(rows)} demonstrations succeed ({record['wall_time_s']:.0f} s); {path}")
     for r in rows:

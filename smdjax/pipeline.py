@@ -277,6 +277,29 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                     tracking_log,
                     deform_particles,
                 )
+            elif stage.object == "rigid" and stage.operation != "grasp":
+                # a scripted motion primitive of the tool (the peanuts task's scoop), executed open loop
+                primitive = getattr(task, "rigid_primitive", None)
+                if primitive is None:
+                    raise ValueError(
+                        f"stage {stage.name!r}: task {config.task!r} has no rigid primitive for operation "
+                        f"{stage.operation!r} (define rigid_primitive(instance, operation, start_pose) on the task)"
+                    )
+                path = np.asarray(primitive(instance, stage.operation, pose), np.float32)[None]
+                frames = path.shape[1] - 1
+                targets = held_targets if held_targets is not None else np.zeros((scene.grasp_indices.shape[0], 4))
+                targets = np.broadcast_to(np.asarray(targets, np.float32), (1, frames + 1) + targets.shape)
+                rollout = backend.make_rollout(scene, 1, frames)
+                belief = belief or _first_belief(observer, instance.scene, world, pose, tracking_log, deform_particles)
+                world, traj = rollout(world, jnp.asarray(path), jnp.asarray(targets))
+                check_health(np.asarray(traj), scene)
+                executed_q.append(np.asarray(traj[0]))
+                executed_poses.append(path[0])
+                pose = path[0, -1]
+                belief = _predict_and_correct(
+                    observer, rollout, belief, world, path, targets, scene,
+                    targets[0, -1], tracking_log, deform_particles,
+                )  # fmt: skip
             # rigid grasps: robot B holds the rigid body from the start (kinematic grasp)
             continue
         # interaction stage: closed-loop gradient optimisation

@@ -184,13 +184,11 @@ class PeanutsTask:
         q = quat_mul(common.yaw_quat(np.pi), quat_about([0.0, 1.0, 0.0], np.deg2rad(pitch_deg)))
         return common.compose(instance.extras["bag_pose"], common.pose([x, y, z], q))
 
-    def demo_trajectory(self, instance: TaskInstance) -> tuple[np.ndarray, np.ndarray]:
-        """Scripted ``(rigid_poses (F + 1, 7), grasp_targets (F + 1, G, 4))``."""
-        cfg, sp, size = instance.extras["config"], instance.extras["scoop_params"], instance.extras["bag_size"]
-        fr = cfg["frames"]
+    def _scoop_waypoints(self, instance: TaskInstance) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Poses ``(7,)`` of the scoop: ready (lip before the pile), swept (through it), tilted back."""
+        cfg = instance.extras["config"]
         pile_x, pile_y = instance.extras["pile_center"]
         floor_z = scoop_scene.PLATE_THICKNESS + 1e-3
-        start = np.asarray(instance.rigid_initial_pose, np.float64)
         # Body origin = back wall foot; lip at origin + length along body +x (= bag -x).
         # The floor's top surface slides along the table (the kinematic scoop may dip below it), so
         # the lip passes under the peanuts instead of pushing them.
@@ -198,6 +196,14 @@ class PeanutsTask:
         ready = self._local(instance, self._start_x(instance), pile_y, sweep_z, 0.0)
         swept = self._local(instance, pile_x - cfg["sweep_past"], pile_y, sweep_z, 0.0)
         tilted = self._local(instance, pile_x - cfg["sweep_past"], pile_y, floor_z + 0.03, -cfg["tilt_back_deg"])
+        return ready, swept, tilted
+
+    def demo_trajectory(self, instance: TaskInstance) -> tuple[np.ndarray, np.ndarray]:
+        """Scripted ``(rigid_poses (F + 1, 7), grasp_targets (F + 1, G, 4))``."""
+        cfg, sp, size = instance.extras["config"], instance.extras["scoop_params"], instance.extras["bag_size"]
+        fr = cfg["frames"]
+        start = np.asarray(instance.rigid_initial_pose, np.float64)
+        ready, swept, tilted = self._scoop_waypoints(instance)
         # Pour: the lip (body x = length) at pour_depth inside the opening and pour_height up.
         tilt = np.deg2rad(cfg["pour_tilt_deg"])
         origin_x = size["length"] - cfg["pour_depth"] + sp.length * np.cos(tilt)
@@ -218,6 +224,18 @@ class PeanutsTask:
         )  # fmt: skip
         assert poses.shape[0] == targets.shape[0], (poses.shape, targets.shape)
         return poses.astype(np.float32), targets
+
+    def rigid_primitive(self, instance: TaskInstance, operation: str, start_pose: np.ndarray) -> np.ndarray:
+        """Scripted tool motion of an auxiliary stage: ``"scoop"`` sweeps the scoop from ``start_pose``
+        through the pile and tips it back (the demonstration's first three segments); ``(F + 1, 7)``."""
+        if operation != "scoop":
+            raise ValueError(f"peanuts: no rigid primitive {operation!r} (known: 'scoop')")
+        fr = instance.extras["config"]["frames"]
+        ready, swept, tilted = self._scoop_waypoints(instance)
+        start = np.asarray(start_pose, np.float64)
+        return common.pose_path([start, ready, swept, tilted], [fr["ready"], fr["sweep"], fr["tilt"]]).astype(
+            np.float32
+        )
 
     def demonstrate(self, instance: TaskInstance, backend) -> Demonstration:
         """Scripted expert (see module doc); returns the final relative pose T_rd and the success report."""
