@@ -284,3 +284,39 @@ def copy_frame(
     world = tid / particles_per_world
     p = tid - world * particles_per_world
     dst[(world * frames_plus_one + frame) * particles_per_world + p] = src[tid]
+
+
+# Newton's particle-particle contact (hash grid) does not know worlds: copies of one loose particle
+# in two worlds sit at the same point (distance 0, normal 0/0 = NaN). This kernel pairs each loose
+# particle only with the particles of its own world, on a 2D grid (loose particle, other particle).
+@wp.kernel
+def loose_particle_contact(
+    particle_q: wp.array[wp.vec3],
+    particle_qd: wp.array[wp.vec3],
+    particle_radius: wp.array[float],
+    particles_per_world: int,
+    num_cloth: int,
+    num_loose: int,
+    ke: float,
+    kd: float,
+    mu: float,
+    kf: float,
+    particle_f: wp.array[wp.vec3],
+):
+    """Penalty contact of loose particles with every other particle of their world (each loose-loose
+    pair once, from its lower index; loose-cloth pairs push both)."""
+    row, j = wp.tid()
+    world = row // num_loose
+    i = world * particles_per_world + num_cloth + row % num_loose
+    k = world * particles_per_world + j
+    if k == i:
+        return
+    if j >= num_cloth and k < i:
+        return  # a loose-loose pair is handled once, by the lower-indexed particle's row
+    n = particle_q[i] - particle_q[k]
+    d = wp.length(n)
+    pen = particle_radius[i] + particle_radius[k] - d
+    if pen > 0.0 and d > 1.0e-9:
+        f = penalty_force(pen, n / d, particle_qd[i] - particle_qd[k], ke, kd, mu, kf)
+        wp.atomic_add(particle_f, i, f)
+        wp.atomic_sub(particle_f, k, f)

@@ -95,16 +95,10 @@ def _build_model(scene: SceneSpec, num_worlds: int, device: str) -> newton.Model
         mass[loose] = scene.loose_mass
     model.particle_mass.assign(mass)
     model.particle_inv_mass.assign(1.0 / mass)
-    if scene.loose_particles.shape[0] == 0:
-        # Particle-particle contact is only needed for loose pieces; Newton warns it corrupts gradients.
-        model.particle_grid = None
-    else:
-        # Newton's default particle-particle contact (ke=1e3, kd=1e2) explodes with gram-scale pieces;
-        # use the scene's contact model, which is matched to the particle mass.
-        model.particle_ke = scene.contact_stiffness
-        model.particle_kd = scene.contact_damping
-        model.particle_kf = scene.friction_stiffness
-        model.particle_mu = scene.friction
+    # Newton's hash-grid particle contact pairs particles across worlds (identical copies at distance
+    # 0 give NaN normals with B > 1) and its defaults explode with gram-scale pieces; loose pieces use
+    # kernels.contacts.loose_particle_contact instead (world-aware, the scene's contact model).
+    model.particle_grid = None
     return model
 
 
@@ -197,6 +191,22 @@ class _WarpRollout:
                     frame,
                     alpha,
                     scene.frame_dt,
+                    *contact,
+                ],
+                outputs=[state_in.particle_f],
+            )
+        num_loose = int(scene.loose_particles.shape[0])
+        if num_loose:
+            wp.launch(
+                contact_kernels.loose_particle_contact,
+                dim=(self.num_worlds * num_loose, self.particles_per_world),
+                inputs=[
+                    state_in.particle_q,
+                    state_in.particle_qd,
+                    self.model.particle_radius,
+                    self.particles_per_world,
+                    scene.cloth.num_particles,
+                    num_loose,
                     *contact,
                 ],
                 outputs=[state_in.particle_f],
