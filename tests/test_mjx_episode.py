@@ -41,7 +41,9 @@ def test_peanuts_episode_runs_on_mjx(tmp_path):
     assert np.isfinite(summary["final_c_pos_m"]) and np.isfinite(summary["final_loss"])
     scene = record.instance.scene
     traj = record.executed_trajectory
-    assert traj.shape == (LIFT_FRAMES + HORIZON + 1, scene.num_particles, 3)
+    # every executed stage (the pipeline decides which: lift, scoop, ...) plus the optimised chunk
+    assert traj.shape[0] >= HORIZON + 1 and traj.shape[1:] == (scene.num_particles, 3)
+    assert record.executed_poses.shape == (traj.shape[0], 7)
     assert np.all(np.isfinite(traj)) and np.all(np.isfinite(record.executed_poses))
     assert all(np.all(np.isfinite(h)) for h in record.loss_history)
     # the figures of experiments/optimize.py
