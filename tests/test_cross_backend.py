@@ -41,6 +41,8 @@ SPHERE_REST_TOL = 0.002  # height of the dropped sphere once it has landed
 SPHERE_SETTLED_FRAME = 9
 SPHERE_PUSH_TOL = 0.004  # x of the pushed sphere at the end (friction models differ)
 GRASP_TOL = 0.005  # grasped corner vs its target
+#: A Newton world run alone vs together with the others [m] (float32 rounding of the batched launch).
+WORLD_INDEPENDENCE_TOL = 1e-5
 #: Newton gradient check in float32: central-difference step [m] and relative tolerance.
 NEWTON_FD_STEP, NEWTON_GRAD_RTOL = 1e-4, 0.05
 
@@ -118,10 +120,7 @@ def _newton_loose_traj(scene, num_worlds: int) -> np.ndarray:
 
 @needs_newton
 def test_dropped_and_pushed_sphere_agrees(scene, mjx_traj):
-    # Newton side one world per rollout: with loose particles, several Newton worlds share one
-    # particle-particle hash grid and sit at the same place, so coincident particles of different
-    # worlds "collide" (test_newton_worlds_with_loose_particles_are_independent below).
-    newton_traj = np.concatenate([_newton_loose_traj_world(scene, w) for w in range(NUM_WORLDS)], axis=0)
+    newton_traj = _newton_loose_traj(scene, NUM_WORLDS)
     assert np.all(np.isfinite(newton_traj))
     # both engines: the sphere fell and rests on the ground in both worlds
     for traj in (mjx_traj, newton_traj):
@@ -134,23 +133,22 @@ def test_dropped_and_pushed_sphere_agrees(scene, mjx_traj):
     np.testing.assert_allclose(mjx_traj[1, PRESS_FRAME:, :9], newton_traj[1, PRESS_FRAME:, :9], atol=CLOTH_RESTING_TOL)
 
 
+@needs_newton
+def test_newton_worlds_with_loose_particles_are_independent(scene):
+    """Each Newton world alone gives the same trajectory as the worlds together (loose-particle contact
+    must not pair copies of a particle across worlds, which once gave NaN for B > 1)."""
+    together = _newton_loose_traj(scene, NUM_WORLDS)
+    alone = np.concatenate([_newton_loose_traj_world(scene, w) for w in range(NUM_WORLDS)], axis=0)
+    assert np.all(np.isfinite(together))
+    np.testing.assert_allclose(together, alone, atol=WORLD_INDEPENDENCE_TOL)
+
+
 def _newton_loose_traj_world(scene, world: int) -> np.ndarray:
     """World ``world`` of the two-world motion, run alone (one Newton world)."""
     rollout = get_backend("newton").make_rollout(scene, 1, NUM_FRAMES)
     poses = tool_poses([0.0, 0.04], jnp.float32)[world : world + 1]
     targets = grasp_targets(scene, jnp.float32)[world : world + 1]
     return np.asarray(rollout(rollout.initial_state(), poses, targets)[1])
-
-
-@needs_newton
-@pytest.mark.xfail(
-    strict=True,
-    reason="Newton backend: with loose particles, worlds overlap in Newton's shared particle-particle "
-    "hash grid (SolverSemiImplicit, no per-world filter): coincident particles of different worlds give "
-    "NaN from the first frame when B > 1 (B = 1 is finite). Reported to the lead (issue 5 notes).",
-)
-def test_newton_worlds_with_loose_particles_are_independent(scene):
-    assert np.all(np.isfinite(_newton_loose_traj(scene, NUM_WORLDS)))
 
 
 @needs_newton
