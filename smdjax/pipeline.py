@@ -24,7 +24,7 @@ from collections.abc import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from . import costs, geometry, observe, sparse, tracking
+from . import arm, costs, geometry, observe, sparse, tracking
 from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage, stage_loss
 from .sim import get_backend
 from .sim.base import SimState
@@ -448,6 +448,13 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
         tau_m=corr.tau,
         wall_time_s=time.perf_counter() - t_start,
     )
+    # Could robot B's arm have executed the motion? (IK of every executed pose; error module "other")
+    base = arm.resolve_arm_base_pose(opt.arm_base_pose, instance.scene)
+    reach = arm.reachability_report(executed_p, base, opt.tcp_in_rigid)
+    summary["arm_reachability"] = reach
+    if not reach["reachable"] and failure is None:
+        failure = f"the arm cannot reach executed poses at frames {reach['unreachable_frames'][:10]}"
+        summary.update(success=False, failure_module="other", failure=failure)
     if not report.success and failure is None:
         summary["failure_module"] = "optimization"
     say("done", 1.0)

@@ -45,6 +45,9 @@ optim:
   clip_norm: 1.0
   initial_guess: stay     # stay (all waypoints at the current pose) | kabsch
   through_simulation: true
+  reachability: false     # add the arm's differentiable reachability cost of the waypoints (smdjax.arm)
+  w_reach: 0.01
+  arm_base_pose: null     # [px, py, pz, qx, qy, qz, qw] world pose of robot B's arm base; null: beside the deformable
   seed: 0
 output_dir: outputs
 hydra:

@@ -66,9 +66,7 @@ def _subsample(points: np.ndarray, max_points: int) -> np.ndarray:
     return points[np.linspace(0, points.shape[0] - 1, max_points).astype(np.int64)]
 
 
-def _view_limits(
-    uv: np.ndarray, width_px: int, height_px: int
-) -> tuple[tuple[float, float], tuple[float, float]]:
+def _view_limits(uv: np.ndarray, width_px: int, height_px: int) -> tuple[tuple[float, float], tuple[float, float]]:
     """Axis limits that contain ``uv`` with a margin and keep metres square in pixels."""
     if uv.shape[0] == 0:
         uv = np.zeros((1, 2))
@@ -188,9 +186,7 @@ def render_keypoint_image(
                 zorder=3 + rank,
             )
         anchors_px = axes.transData.transform(uv)
-        offsets_px = _label_offsets_px(
-            anchors_px[order[::-1]], [len(str(keypoints[k][0])) for k in order[::-1]]
-        )
+        offsets_px = _label_offsets_px(anchors_px[order[::-1]], [len(str(keypoints[k][0])) for k in order[::-1]])
         for k, offset in zip(order[::-1], offsets_px):  # near to far: nearer labels get the best place
             keypoint_id, _, color = keypoints[k]
             axes.annotate(
@@ -205,9 +201,7 @@ def render_keypoint_image(
                 bbox={"boxstyle": "round,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.8},
             )
     legend = f"blue: rigid ids 0-{num_rigid - 1}" if num_rigid else "no rigid keypoints"
-    legend += (
-        f"   red: deformable ids {num_rigid}-{num_rigid + deformable.shape[0] - 1}" if len(deformable) else ""
-    )
+    legend += f"   red: deformable ids {num_rigid}-{num_rigid + deformable.shape[0] - 1}" if len(deformable) else ""
     axes.text(0.01, 0.01, legend, transform=axes.transAxes, fontsize=9, color="black", va="bottom")
     if title:
         axes.text(0.5, 0.99, title, transform=axes.transAxes, fontsize=10, ha="center", va="top")

@@ -143,16 +143,12 @@ def resolve_vlm_config(config: Mapping | None = None, environ: Mapping[str, str]
     model = config.get("model") or environ.get(ENV_MODEL)
     api_key = config.get("api_key") or environ.get(ENV_API_KEY) or None
     if not base_url:
-        raise VLMConfigError(
-            f"no VLM endpoint: set config 'base_url' or the environment variable {ENV_BASE_URL}"
-        )
+        raise VLMConfigError(f"no VLM endpoint: set config 'base_url' or the environment variable {ENV_BASE_URL}")
     parsed = urllib.parse.urlparse(str(base_url))
     if parsed.scheme not in ("http", "https") or not parsed.netloc:
         raise VLMConfigError(f"VLM base_url must be an http(s) URL like https://host/v1, got {base_url!r}")
     if not model:
-        raise VLMConfigError(
-            f"VLM endpoint {base_url!r} is configured but no model: set config 'model' or {ENV_MODEL}"
-        )
+        raise VLMConfigError(f"VLM endpoint {base_url!r} is configured but no model: set config 'model' or {ENV_MODEL}")
     try:
         settings = VLMConfig(
             base_url=str(base_url),
@@ -198,8 +194,7 @@ def _reply_text(payload) -> str:
         content = payload["choices"][0]["message"]["content"]
     except (KeyError, IndexError, TypeError):
         raise VLMResponseError(
-            "the endpoint's reply has no choices[0].message.content: "
-            + json.dumps(payload)[:_MAX_BODY_CHARS_IN_ERROR]
+            "the endpoint's reply has no choices[0].message.content: " + json.dumps(payload)[:_MAX_BODY_CHARS_IN_ERROR]
         ) from None
     if isinstance(content, list):  # some servers return content parts
         content = "".join(part.get("text", "") for part in content if isinstance(part, dict))
@@ -231,9 +226,7 @@ class ChatClient:
         headers = {"Content-Type": "application/json", "Accept": "application/json"}
         if self.config.api_key:
             headers["Authorization"] = f"Bearer {self.config.api_key}"
-        request = urllib.request.Request(
-            self.config.completions_url, data=body, headers=headers, method="POST"
-        )
+        request = urllib.request.Request(self.config.completions_url, data=body, headers=headers, method="POST")
         # Loopback endpoints (local servers, tests) never go through an environment proxy.
         handlers = [urllib.request.ProxyHandler({})] if _is_loopback(self.config.completions_url) else []
         opener = urllib.request.build_opener(*handlers)
@@ -274,15 +267,11 @@ class ChatClient:
                     raise last_error from None
                 continue
             except TimeoutError:
-                last_error = VLMTimeoutError(
-                    f"VLM endpoint {url} did not answer within {self.config.timeout_s} s"
-                )
+                last_error = VLMTimeoutError(f"VLM endpoint {url} did not answer within {self.config.timeout_s} s")
                 continue
             except urllib.error.URLError as error:
                 if isinstance(error.reason, (TimeoutError, socket.timeout)):
-                    last_error = VLMTimeoutError(
-                        f"VLM endpoint {url} did not answer within {self.config.timeout_s} s"
-                    )
+                    last_error = VLMTimeoutError(f"VLM endpoint {url} did not answer within {self.config.timeout_s} s")
                 else:
                     last_error = VLMConnectionError(f"cannot reach VLM endpoint {url}: {error.reason}")
                 continue
@@ -312,9 +301,7 @@ class VLMPlanner:
     client: ChatClient
 
     @classmethod
-    def from_config(
-        cls, config: Mapping | None = None, environ: Mapping[str, str] | None = None
-    ) -> VLMPlanner:
+    def from_config(cls, config: Mapping | None = None, environ: Mapping[str, str] | None = None) -> VLMPlanner:
         return cls(ChatClient(resolve_vlm_config(config, environ)))
 
     @property
@@ -344,9 +331,7 @@ class VLMPlanner:
                 "the VLM planner needs images: the annotated keypoint image first, then demonstration "
                 "frames (see smdjax.planning.annotate.planner_images)"
             )
-        prompt_text = build_prompt(
-            task_description, keypoints, num_demonstration_images=max(len(images) - 1, 0)
-        )
+        prompt_text = build_prompt(task_description, keypoints, num_demonstration_images=max(len(images) - 1, 0))
         messages = build_messages(prompt_text, images)
         first_reply = self.client.complete(messages)
         try:

@@ -88,9 +88,7 @@ class AnnotatedKeypoints:
         pairs = tuple((int(r), int(d)) for r, d in self.sparse_pairs)
         for r, d in pairs:
             if self.object_of(r) != "rigid" or self.object_of(d) != "deformable":
-                raise ValueError(
-                    f"sparse pair ({r}, {d}) must be (rigid id, deformable id); {self.describe_ids()}"
-                )
+                raise ValueError(f"sparse pair ({r}, {d}) must be (rigid id, deformable id); {self.describe_ids()}")
         object.__setattr__(self, "sparse_pairs", pairs)
         for name, count in (
             ("rigid_source_indices", num_rigid),
@@ -250,9 +248,7 @@ def deformable_regions_from_particles(
 ) -> dict[str, tuple[int, ...]]:
     """:func:`keypoint_regions_from_point_regions` for the cloth: skeleton particle indices
     ``(N_d,)``, particle regions, particle positions ``(P, 3)`` [m] -> region name -> rows of K_d."""
-    return keypoint_regions_from_point_regions(
-        skeleton_particle_indices, particle_regions, particle_positions
-    )
+    return keypoint_regions_from_point_regions(skeleton_particle_indices, particle_regions, particle_positions)
 
 
 def build_annotated_keypoints(

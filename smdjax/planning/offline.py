@@ -151,9 +151,7 @@ def _parse_keypoint_reference(where: str, raw) -> KeypointReference:
         raise StageDataError(
             f"{where}.keypoint: 'select' must be one of {SELECT_WORDS} or an integer index, got {select!r}"
         )
-    return KeypointReference(
-        raw["object"], _non_empty_string(f"{where}.keypoint", "region", raw["region"]), select
-    )
+    return KeypointReference(raw["object"], _non_empty_string(f"{where}.keypoint", "region", raw["region"]), select)
 
 
 def _parse_pairs_reference(where: str, raw) -> PairsReference:
@@ -195,14 +193,10 @@ def _parse_stage(where: str, raw) -> StageSpec:
     if not isinstance(description, str):
         raise StageDataError(f"{where}: 'description' must be a string")
     if stage_type == INTERACTION_TYPE:
-        return StageSpec(
-            name, stage_type, raw["robot"], description, pairs=_parse_pairs_reference(where, raw["pairs"])
-        )
+        return StageSpec(name, stage_type, raw["robot"], description, pairs=_parse_pairs_reference(where, raw["pairs"]))
     operation = raw["operation"]
     if operation not in AUXILIARY_OPERATIONS:
-        raise StageDataError(
-            f"{where}: unknown operation {operation!r} (allowed: {', '.join(AUXILIARY_OPERATIONS)})"
-        )
+        raise StageDataError(f"{where}: unknown operation {operation!r} (allowed: {', '.join(AUXILIARY_OPERATIONS)})")
     params, problems = read_operation_params(raw, operation)
     if problems:
         raise StageDataError(f"{where}: " + "; ".join(problems))
@@ -255,9 +249,7 @@ def load_stage_data(task: str) -> StageData:
     resource = data_path(STAGE_DATA_DIR, f"{task}.json")
     source = f"scenes/{STAGE_DATA_DIR}/{task}.json"
     if not resource.is_file():
-        raise StageDataError(
-            f"no stage data for task {task!r} ({source}); tasks with stage data: {stage_data_tasks()}"
-        )
+        raise StageDataError(f"no stage data for task {task!r} ({source}); tasks with stage data: {stage_data_tasks()}")
     try:
         value = json.loads(resource.read_text(encoding="utf-8"))
     except json.JSONDecodeError as error:
@@ -285,9 +277,7 @@ def _region_ids(keypoints: AnnotatedKeypoints, kind: str, region: str, stage_nam
     return ids
 
 
-def select_keypoint(
-    keypoints: AnnotatedKeypoints, reference: KeypointReference, stage_name: str = "?"
-) -> int:
+def select_keypoint(keypoints: AnnotatedKeypoints, reference: KeypointReference, stage_name: str = "?") -> int:
     """Global id of the keypoint a :class:`KeypointReference` names."""
     ids = _region_ids(keypoints, reference.object, reference.region, stage_name)
     select = reference.select
@@ -325,8 +315,7 @@ def select_pairs(
             pairs = tuple(p for p in pairs if p[side] in members)
             if not pairs:
                 raise StageResolutionError(
-                    f"stage {stage_name!r}: no C_sparse pair has its {kind} keypoint "
-                    f"in {kind} region {region!r}"
+                    f"stage {stage_name!r}: no C_sparse pair has its {kind} keypoint in {kind} region {region!r}"
                 )
     return pairs
 
@@ -358,9 +347,7 @@ def resolve_stage_data(stage_data: StageData, keypoints: AnnotatedKeypoints) -> 
             )
     problems = plan_problems(stages)
     if problems:
-        raise StageResolutionError(
-            f"{stage_data.source}: the resolved plan is impossible: " + "; ".join(problems)
-        )
+        raise StageResolutionError(f"{stage_data.source}: the resolved plan is impossible: " + "; ".join(problems))
     return tuple(stages)
 
 
@@ -375,9 +362,7 @@ class OfflinePlanner:
     def for_task(cls, task: str) -> OfflinePlanner:
         return cls(load_stage_data(task))
 
-    def plan(
-        self, task_description: str, keypoints: AnnotatedKeypoints, images: Sequence[bytes] = ()
-    ) -> PlanResult:
+    def plan(self, task_description: str, keypoints: AnnotatedKeypoints, images: Sequence[bytes] = ()) -> PlanResult:
         """Resolve the stage data against ``keypoints`` (``task_description`` and ``images`` are unused)."""
         del task_description, images
         return PlanResult(stages=resolve_stage_data(self.stage_data, keypoints), planner_name=self.name)

@@ -188,8 +188,7 @@ def _read_auxiliary(raw: dict, name: str, robot: str, description: str, keypoint
         problems.append(f"missing 'operation' (one of {', '.join(AUXILIARY_OPERATIONS)})")
     elif operation not in AUXILIARY_OPERATIONS:
         problems.append(
-            f"unknown operation {operation_raw!r} for an auxiliary stage "
-            f"(allowed: {', '.join(AUXILIARY_OPERATIONS)})"
+            f"unknown operation {operation_raw!r} for an auxiliary stage (allowed: {', '.join(AUXILIARY_OPERATIONS)})"
         )
         operation = None
     raw_keypoint = raw.get("keypoint", raw.get("keypoint_id"))
@@ -200,23 +199,17 @@ def _read_auxiliary(raw: dict, name: str, robot: str, description: str, keypoint
     if raw_keypoint is None:
         problems.append("missing 'keypoint' (an auxiliary stage operates exactly one keypoint id)")
     elif keypoint_id is None:
-        problems.append(
-            f"'keypoint' must be ONE integer keypoint id, got {_shorten(json.dumps(raw_keypoint))}"
-        )
+        problems.append(f"'keypoint' must be ONE integer keypoint id, got {_shorten(json.dumps(raw_keypoint))}")
     else:
         kind = keypoints.object_of(keypoint_id)
         if kind is None:
-            problems.append(
-                f"keypoint {keypoint_id} is not among the annotated keypoints ({keypoints.describe_ids()})"
-            )
+            problems.append(f"keypoint {keypoint_id} is not among the annotated keypoints ({keypoints.describe_ids()})")
     stated_object = raw.get("object")
     if stated_object is not None and kind is not None:
         stated = _normalise_word(stated_object)
         stated = {"soft": "deformable", "cloth": "deformable"}.get(stated, stated)
         if stated != kind:
-            problems.append(
-                f"keypoint {keypoint_id} lies on the {kind} object, not on the {stated_object!r} object"
-            )
+            problems.append(f"keypoint {keypoint_id} lies on the {kind} object, not on the {stated_object!r} object")
     params = {}
     if operation is not None:
         params, param_problems = read_operation_params(raw, operation)
@@ -243,9 +236,7 @@ def _read_interaction(raw: dict, name: str, robot: str, description: str, keypoi
     if raw_pairs is None or (isinstance(raw_pairs, list) and not raw_pairs):
         return None, ["interaction stage has no keypoint pairs ('pairs': [[rigid_id, deformable_id], ...])"]
     if not isinstance(raw_pairs, list):
-        return None, [
-            f"'pairs' must be a list of [rigid_id, deformable_id], got {_shorten(json.dumps(raw_pairs))}"
-        ]
+        return None, [f"'pairs' must be a list of [rigid_id, deformable_id], got {_shorten(json.dumps(raw_pairs))}"]
     pairs = []
     for raw_pair in raw_pairs:
         ids = [_as_int(v) for v in raw_pair] if isinstance(raw_pair, (list, tuple)) else []
@@ -256,8 +247,7 @@ def _read_interaction(raw: dict, name: str, robot: str, description: str, keypoi
         unknown = [i for i, k in zip(ids, kinds) if k is None]
         if unknown:
             problems.append(
-                f"pair {ids}: keypoint(s) {unknown} not among the annotated keypoints "
-                f"({keypoints.describe_ids()})"
+                f"pair {ids}: keypoint(s) {unknown} not among the annotated keypoints ({keypoints.describe_ids()})"
             )
             continue
         if kinds[0] == kinds[1]:
@@ -375,16 +365,12 @@ def plan_problems(stages: Sequence[Stage]) -> list[str]:
                 held[stage.robot] = None
         elif stage.operation in OPERATIONS_NEEDING_HELD_RIGID:
             if stage.object != "rigid":
-                problems.append(
-                    f"{label}: {stage.operation} needs a rigid keypoint (the tool), got a deformable one"
-                )
+                problems.append(f"{label}: {stage.operation} needs a rigid keypoint (the tool), got a deformable one")
             if holding is None or holding[0] != "rigid":
                 problems.append(
                     f"{label}: robot {stage.robot} must hold the rigid tool to {stage.operation}; "
                     "grasp a rigid keypoint first"
                 )
     if not any(isinstance(s, InteractionStage) for s in stages):
-        problems.append(
-            "the plan has no interaction stage (rigid-deformable contact); at least one is required"
-        )
+        problems.append("the plan has no interaction stage (rigid-deformable contact); at least one is required")
     return problems

@@ -72,14 +72,7 @@ _OPERATION_HELP = {
 def format_output_template() -> str:
     """:data:`OUTPUT_TEMPLATE` as JSON text with one stage per line (compact, easy to copy)."""
     stages = ",\n".join("    " + json.dumps(stage) for stage in OUTPUT_TEMPLATE["stages"])
-    return (
-        "{\n"
-        f'  "inferred_task": {json.dumps(OUTPUT_TEMPLATE["inferred_task"])},\n'
-        '  "stages": [\n'
-        f"{stages}\n"
-        "  ]\n"
-        "}"
-    )
+    return f'{{\n  "inferred_task": {json.dumps(OUTPUT_TEMPLATE["inferred_task"])},\n  "stages": [\n{stages}\n  ]\n}}'
 
 
 def _id_list(ids: range) -> str:
@@ -95,15 +88,11 @@ def _operations_text() -> str:
     for operation in AUXILIARY_OPERATIONS:
         params = OPERATION_PARAMS[operation]
         needs = ", ".join(f"{k} ({'required' if req else 'optional'})" for k, (req, _) in params.items())
-        lines.append(
-            f"  - {operation}: {_OPERATION_HELP[operation]}" + (f"; params: {needs}" if needs else "")
-        )
+        lines.append(f"  - {operation}: {_OPERATION_HELP[operation]}" + (f"; params: {needs}" if needs else ""))
     return "\n".join(lines)
 
 
-def build_prompt(
-    task_description: str, keypoints: AnnotatedKeypoints, num_demonstration_images: int = 1
-) -> str:
+def build_prompt(task_description: str, keypoints: AnnotatedKeypoints, num_demonstration_images: int = 1) -> str:
     """The full user prompt for one planning query.
 
     Args:

@@ -468,8 +468,10 @@ class MjxRollout:
         )
 
     def initial_state(self) -> SimState:
-        """Scene rest positions, zero velocities, replicated over the ``B`` worlds."""
-        q = jnp.broadcast_to(self.rest_positions, (self.num_worlds,) + self.rest_positions.shape)
+        """The scene's initial positions (``scene.initial_positions()``: the rest shape unless a random
+        initial deformation was applied), zero velocities, replicated over the ``B`` worlds."""
+        q0 = jnp.asarray(self.scene.initial_positions(), self.rest_positions.dtype)
+        q = jnp.broadcast_to(q0, (self.num_worlds,) + q0.shape)
         return SimState(particle_q=q, particle_qd=jnp.zeros_like(q))
 
     def __call__(self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array) -> tuple[SimState, jax.Array]:
