@@ -286,37 +286,45 @@ def copy_frame(
     dst[(world * frames_plus_one + frame) * particles_per_world + p] = src[tid]
 
 
-# Newton's particle-particle contact (hash grid) does not know worlds: copies of one loose particle
-# in two worlds sit at the same point (distance 0, normal 0/0 = NaN). This kernel pairs each loose
-# particle only with the particles of its own world, on a 2D grid (loose particle, other particle).
+# Newton's particle-particle contact (hash grid) does not know worlds: copies of one particle in two
+# worlds sit at the same point (distance 0, normal 0/0 = NaN). This kernel pairs particles only within
+# their world, on a 2D grid (particle, other particle of the world), each pair once; its force law is
+# Newton's `particle_force` (spring on penetration, damping only while approaching, Coulomb friction),
+# so a single world behaves as with Newton's grid. Used when a scene has loose particles.
+@wp.func
+def particle_pair_force(n: wp.vec3, v: wp.vec3, c: float, k_n: float, k_d: float, k_f: float, k_mu: float):
+    """Force on the first particle; ``n`` points from the second to the first, ``c < 0`` penetrates."""
+    vn = wp.dot(n, v)
+    fn = c * k_n + wp.min(vn, 0.0) * k_d
+    vt = v - n * vn
+    vs = wp.length(vt)
+    if vs > 0.0:
+        vt = vt / vs
+    ft = wp.min(vs * k_f, k_mu * wp.abs(fn))
+    return -n * fn - vt * ft
+
+
 @wp.kernel
-def loose_particle_contact(
+def world_particle_contact(
     particle_q: wp.array[wp.vec3],
     particle_qd: wp.array[wp.vec3],
     particle_radius: wp.array[float],
     particles_per_world: int,
-    num_cloth: int,
-    num_loose: int,
     ke: float,
     kd: float,
     mu: float,
     kf: float,
     particle_f: wp.array[wp.vec3],
 ):
-    """Penalty contact of loose particles with every other particle of their world (each loose-loose
-    pair once, from its lower index; loose-cloth pairs push both)."""
-    row, j = wp.tid()
-    world = row // num_loose
-    i = world * particles_per_world + num_cloth + row % num_loose
-    k = world * particles_per_world + j
-    if k == i:
+    """Penalty contact between every pair of particles of one world (pair (i, k), i < k, once)."""
+    i, j = wp.tid()
+    k = (i // particles_per_world) * particles_per_world + j
+    if k <= i:
         return
-    if j >= num_cloth and k < i:
-        return  # a loose-loose pair is handled once, by the lower-indexed particle's row
     n = particle_q[i] - particle_q[k]
     d = wp.length(n)
-    pen = particle_radius[i] + particle_radius[k] - d
-    if pen > 0.0 and d > 1.0e-9:
-        f = penalty_force(pen, n / d, particle_qd[i] - particle_qd[k], ke, kd, mu, kf)
+    c = d - particle_radius[i] - particle_radius[k]
+    if c <= 0.0 and d > 1.0e-9:
+        f = particle_pair_force(n / d, particle_qd[i] - particle_qd[k], c, ke, kd, kf, mu)
         wp.atomic_add(particle_f, i, f)
         wp.atomic_sub(particle_f, k, f)

@@ -96,8 +96,9 @@ def _build_model(scene: SceneSpec, num_worlds: int, device: str) -> newton.Model
     model.particle_mass.assign(mass)
     model.particle_inv_mass.assign(1.0 / mass)
     # Newton's hash-grid particle contact pairs particles across worlds (identical copies at distance
-    # 0 give NaN normals with B > 1) and its defaults explode with gram-scale pieces; loose pieces use
-    # kernels.contacts.loose_particle_contact instead (world-aware, the scene's contact model).
+    # 0 give NaN normals with B > 1) and its defaults explode with gram-scale pieces; scenes with loose
+    # pieces use kernels.contacts.world_particle_contact instead (same force law, per world, the scene's
+    # contact parameters; like the grid it also keeps cloth particles apart).
     model.particle_grid = None
     return model
 
@@ -195,18 +196,15 @@ class _WarpRollout:
                 ],
                 outputs=[state_in.particle_f],
             )
-        num_loose = int(scene.loose_particles.shape[0])
-        if num_loose:
+        if scene.loose_particles.shape[0]:
             wp.launch(
-                contact_kernels.loose_particle_contact,
-                dim=(self.num_worlds * num_loose, self.particles_per_world),
+                contact_kernels.world_particle_contact,
+                dim=(n, self.particles_per_world),
                 inputs=[
                     state_in.particle_q,
                     state_in.particle_qd,
                     self.model.particle_radius,
                     self.particles_per_world,
-                    scene.cloth.num_particles,
-                    num_loose,
                     *contact,
                 ],
                 outputs=[state_in.particle_f],
