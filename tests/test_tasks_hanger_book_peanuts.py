@@ -133,12 +133,13 @@ def test_demonstration_succeeds(name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="peanut scooping is not reliable yet (see docs/tasks.md)", strict=False)
 def test_peanuts_demonstration_succeeds():
+    """Default seed with the default (pinch-and-drag) start; 18/20 seeds succeed (docs/tasks.md)."""
     from smdjax.sim import get_backend
+    from smdjax.tasks import build_instance
 
-    task = get_task("peanuts")
-    demo = task.demonstrate(task.build(None, 0), get_backend("newton"))
+    backend = get_backend("newton")
+    demo = get_task("peanuts").demonstrate(build_instance("peanuts", None, 0, backend), backend)
     assert demo.success.success, demo.success.reason
 
 
