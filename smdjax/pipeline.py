@@ -249,13 +249,14 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
     for stage in plan.stages:
         summary.setdefault("executed_stages", []).append(stage.name)
         if stage.__class__.__name__ == "AuxiliaryStage":
-            if stage.object == "deformable" and stage.operation in ("grasp_lift", "lift"):
+            if stage.object == "deformable" and stage.operation in ("grasp_lift", "lift", "grasp"):
                 row = int(stage.keypoint_id) - keypoints.num_rigid
                 particle = int(instance.deformable_skeleton[row])
                 grasp = _grasp_particles(instance, particle, config.grasp_count)
                 scene = dataclasses.replace(instance.scene, grasp_indices=grasp)
                 instance = dataclasses.replace(instance, scene=scene)
-                height = float(stage.params.get("height_m", instance.extras["config"]["lift_height"]))
+                default_height = 0.0 if stage.operation == "grasp" else instance.extras["config"]["lift_height"]
+                height = float(stage.params.get("height_m", default_height))
                 lift = task.lift_targets(instance, config.lift_frames, height)
                 rollout = backend.make_rollout(scene, 1, config.lift_frames)
                 belief = belief or _first_belief(observer, instance.scene, world, pose, tracking_log, deform_particles)
@@ -277,7 +278,16 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                     tracking_log,
                     deform_particles,
                 )
-            elif stage.object == "rigid" and stage.operation != "grasp":
+            elif stage.object == "deformable" and stage.operation == "release":
+                # robot A opens its gripper: the held particles are free from the next rollout on
+                if held_targets is not None:
+                    held_targets = np.concatenate([held_targets[:, :3], np.zeros_like(held_targets[:, 3:])], axis=1)
+            elif stage.object == "deformable" and stage.operation != "hold":  # hold: keep the targets
+                raise ValueError(
+                    f"stage {stage.name!r}: auxiliary operation {stage.operation!r} on the deformable is not "
+                    "implemented (known: grasp, grasp_lift, lift, hold, release)"
+                )
+            elif stage.object == "rigid" and stage.operation not in ("grasp", "release", "hold"):
                 # a scripted motion primitive of the tool (the peanuts task's scoop), executed open loop
                 primitive = getattr(task, "rigid_primitive", None)
                 if primitive is None:
@@ -300,7 +310,8 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                     observer, rollout, belief, world, path, targets, scene,
                     targets[0, -1], tracking_log, deform_particles,
                 )  # fmt: skip
-            # rigid grasps: robot B holds the rigid body from the start (kinematic grasp)
+            # rigid grasp / release: the rigid body is kinematic and moved by the robot that holds it
+            # (which robot is bookkeeping here; the pose stays where the last stage left it)
             continue
         # interaction stage: closed-loop gradient optimisation
         if held_targets is None:
