@@ -463,7 +463,10 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
     base = arm.resolve_arm_base_pose(opt.arm_base_pose, instance.scene)
     reach = arm.reachability_report(executed_p, base, opt.tcp_in_rigid)
     summary["arm_reachability"] = reach
-    if not reach["reachable"] and failure is None:
+    # The default episode moves kinematic grippers (no arm placed in the scene); the arm's
+    # reachability is then reported only. With optim.reachability=true the user asked for the arm,
+    # and an unreachable executed pose fails the episode ("other" in the error breakdown).
+    if opt.reachability and not reach["reachable"] and failure is None:
         failure = f"the arm cannot reach executed poses at frames {reach['unreachable_frames'][:10]}"
         summary.update(success=False, failure_module="other", failure=failure)
     if not report.success and failure is None:

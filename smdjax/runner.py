@@ -73,7 +73,7 @@ def run_from_config(cfg) -> dict:
     viz.rollout_gif(record, out / "rollout.gif")
     status = "SUCCESS" if summary["success"] else "FAILURE"
     print(
-        f"{status}: {summary['success_reason']}\n"
+        f"{status}: {summary.get('failure') or summary['success_reason']}\n"
         f"  final c_pos = {summary['final_c_pos_m']:.4f} m, final c_ori = {summary['final_c_ori_deg']:.2f} deg, "
         f"iterations = {summary['iterations']}, wall time = {summary['wall_time_s']:.1f} s\n"
         f"  planner = {summary['planner']}, observation = {summary['observation']}"
