@@ -130,9 +130,7 @@ def _first_belief(observer, scene, world: SimState, pose, log: list, keypoints) 
     observation; in privileged mode the world's state itself."""
     if observer is None:
         return world
-    prior = np.asarray(scene.cloth.vertices, np.float32)
-    if scene.loose_particles.shape[0]:
-        prior = np.concatenate([prior, np.asarray(scene.loose_particles, np.float32)])
+    prior = scene.rest_positions()
     world_q = np.asarray(world.particle_q[0])
     clouds = observer.see(world_q, pose)
     q, info = observer.estimate(prior, clouds, pose)

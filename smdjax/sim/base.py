@@ -154,6 +154,10 @@ class SceneSpec:
             if q.shape != (self.num_particles, 3):
                 raise ValueError(f"initial_particle_q must have shape ({self.num_particles}, 3), got {q.shape}")
             return q
+        return self.rest_positions()
+
+    def rest_positions(self) -> np.ndarray:
+        """``(P_total, 3)`` [m]: the cloth's rest shape followed by the loose particles' nominal places."""
         q = np.asarray(self.cloth.vertices, np.float32)
         if self.loose_particles.shape[0]:
             q = np.concatenate([q, np.asarray(self.loose_particles, np.float32)])

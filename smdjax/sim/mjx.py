@@ -449,13 +449,7 @@ class MjxRollout:
         self.model = mjx.put_model(self.mj_model, impl="jax")
         self.data0 = mjx.make_data(self.model, impl="jax")
         dtype = self.data0.qpos.dtype
-        rest = np.concatenate(
-            [
-                np.asarray(scene.cloth.vertices, np.float64).reshape(-1, 3),
-                np.asarray(scene.loose_particles, np.float64).reshape(-1, 3),
-            ]
-        )
-        self.rest_positions = jnp.asarray(rest, dtype)
+        self.rest_positions = jnp.asarray(scene.rest_positions(), dtype)
         mass = np.where(grasp < scene.cloth.num_particles, scene.cloth.particle_mass, scene.loose_mass)
         damping = GRASP_DAMPING_RATIO * 2.0 * np.sqrt(scene.grasp_stiffness * mass)
         self._statics = _Statics(
