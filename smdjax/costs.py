@@ -41,7 +41,13 @@ def position_cost(rigid_keypoints: jax.Array, deformable_keypoints: jax.Array) -
 
 def _angle_between(a: jax.Array, b: jax.Array) -> jax.Array:
     cross = geometry.safe_norm(jnp.cross(a, b), eps=PLANE_EPS)
-    return jnp.arctan2(cross, jnp.dot(a, b))
+    dot = jnp.dot(a, b)
+    # A vanished plane vector (exactly collinear keypoints) leaves atan2(0, 0), whose gradient is
+    # NaN; the angle is meaningless there and the confidence fades it out, so return 0 with a zero
+    # gradient (double `where`, so the unused branch sees safe inputs).
+    degenerate = cross + jnp.abs(dot) < PLANE_EPS * PLANE_EPS
+    angle = jnp.arctan2(jnp.where(degenerate, 0.0, cross), jnp.where(degenerate, 1.0, dot))
+    return jnp.where(degenerate, 0.0, angle)
 
 
 def orientation_confidence(rigid_plane: jax.Array, deformable_plane: jax.Array) -> jax.Array:

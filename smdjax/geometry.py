@@ -268,9 +268,11 @@ def plane_normal(p1: jax.Array, p2: jax.Array, p3: jax.Array, eps: float = 1e-12
 def triangle_quality(p1: jax.Array, p2: jax.Array, p3: jax.Array) -> jax.Array:
     """Scale-free shape quality in ``[0, 1]``: 1 for equilateral, 0 for collinear points.
 
-    ``4 sqrt(3) area / (sum of squared edge lengths)``.
+    ``4 sqrt(3) area / (sum of squared edge lengths)``. The area goes through :func:`safe_norm`
+    (eps 1e-12 m^2) so the gradient is finite (zero) at exactly collinear points, where ``|c|`` has
+    none: a flat cloth grid makes such triples, and one NaN there poisons the whole update.
     """
-    area = 0.5 * jnp.linalg.norm(plane_cross(p1, p2, p3), axis=-1)
+    area = 0.5 * safe_norm(plane_cross(p1, p2, p3), eps=1e-12)
     edges = jnp.sum((p2 - p1) ** 2, axis=-1) + jnp.sum((p3 - p2) ** 2, axis=-1) + jnp.sum((p1 - p3) ** 2, axis=-1)
     return 4.0 * jnp.sqrt(3.0) * area / jnp.maximum(edges, 1e-30)
 

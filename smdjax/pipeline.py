@@ -353,6 +353,7 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
     elif opt.arm_base_pose is not None:
         summary["arm_base_placement"] = {"placement": "optim.arm_base_pose", "arm_base_pose": list(opt.arm_base_pose)}
     iterations = 0
+    skipped_steps = 0  # optimiser updates skipped for a NaN/inf gradient
     initial_loss = final_terms = None
     for stage in plan.stages:
         summary.setdefault("executed_stages", []).append(stage.name)
@@ -495,6 +496,7 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
                 step_fn=make_stage_step(rollout, stage_opt),
             )
             iterations += stage_opt.steps
+            skipped_steps += result.skipped_steps
             loss_history.append(result.loss_history)
             if initial_loss is None:
                 initial_loss = float(result.loss_history[0][0])
@@ -545,6 +547,7 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
         final_c_pos_m=c_pos,
         final_c_ori_deg=float(np.degrees(c_ori)),
         iterations=iterations,
+        skipped_gradient_steps=skipped_steps,
         replans=len(loss_history),
         loss_initial_guess=initial_loss,
         keypoint_cost_final=opt.w_pos * c_pos + opt.w_ori * c_ori,

@@ -66,6 +66,21 @@ def test_near_collinear_triangle_fades_out():
     assert np.all(np.isfinite(np.asarray(g)))
 
 
+def test_exactly_collinear_keypoints_have_finite_zero_gradient():
+    """Three particles in a row of a flat cloth grid: the directional term is faded out to zero and its
+    gradient must be zero, not NaN (a NaN here made the optimiser skip every update)."""
+    good = jnp.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1, 0]])
+    in_a_row = jnp.array([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0]])
+    for argnum in (0, 1):
+        planes = (in_a_row, good) if argnum == 0 else (good, in_a_row)
+        g = np.asarray(jax.grad(costs.orientation_cost, argnums=argnum)(*planes))
+        assert np.all(np.isfinite(g)) and np.allclose(g, 0.0)
+    rigid = jnp.concatenate([good, in_a_row + 0.001])
+    deformable = jnp.concatenate([good + 0.01, in_a_row])
+    g = jax.grad(lambda r: costs.keypoint_cost(r, deformable, jnp.array([3, 4, 5]))[0])(rigid)
+    assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).max() > 0.0  # c_pos still pulls
+
+
 def test_sparse_correspondences_and_errors():
     rng = np.random.default_rng(SEED)
     kr = rng.uniform(size=(30, 3))

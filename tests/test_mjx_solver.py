@@ -69,3 +69,28 @@ def test_adapter_equals_mjx_step_and_differentiates(model_and_data):
         jax.grad(lambda v: final_x(mjx.step, v))(0.2)  # why the adapter exists
     grad = jax.grad(lambda v: final_x(mjx_solver.step, v))(0.2)
     assert np.isfinite(float(grad)) and float(grad) > 0.0
+
+
+def test_float32_gradients_stay_finite_once_the_solver_has_converged():
+    """Regression: a held cloth corner (grasp spring) plus free fall converges within the warm start
+    after a few substeps; MJX's line search from a converged iterate has a ~0 search direction and
+    its float32 backward pass returned NaN for every input (so the optimiser skipped every update).
+    The adapter skips such iterations (see ``mjx_solver.solve``)."""
+    from smdjax.sim import get_backend
+    from smdjax.sim.mjx import patch_scene
+
+    scene = patch_scene(resolution=3)  # float32, 8 substeps a frame, corner 0 held
+    rollout = get_backend("mjx").make_rollout(scene, 1, 1)
+    state = rollout.initial_state()
+    grasp = np.asarray(scene.grasp_indices)
+    held = np.concatenate([scene.cloth.vertices[grasp], np.ones((len(grasp), 1))], -1)
+    targets = jnp.asarray(np.broadcast_to(held, (1, 2, len(grasp), 4)), jnp.float32)
+    poses = jnp.asarray([[[0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0]] * 2], jnp.float32)  # tool far above
+
+    def centre_height(p, t):
+        return jnp.sum(rollout(state, p, t)[1][:, 1, 4, 2])
+
+    d_poses, d_targets = jax.grad(centre_height, argnums=(0, 1))(poses, targets)
+    assert state.particle_q.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(d_poses))) and np.all(np.isfinite(np.asarray(d_targets)))
+    assert np.abs(np.asarray(d_targets)).max() > 0.0  # the held corner does pull on the centre

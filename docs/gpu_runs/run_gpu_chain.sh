@@ -1,9 +1,9 @@
 #!/bin/bash
-# Third call of the chain: assemble the wheel bundle carried in three parts, install, benchmark.
+# Last call of the chain: assemble the wheel bundle carried in four parts, install, benchmark.
 REPO=$(pwd)
 set -o pipefail
-cp .whlw3/part02 /tmp/p/ && cd /tmp/p && cat part00 part01 part02 > bundle.tar && sha256sum bundle.tar | tee $OUT/bundle_sha.txt
-grep -q "$(cat $REPO/.whlw3/bundle.sha)" $OUT/bundle_sha.txt || { echo "bundle checksum mismatch"; exit 3; }
+cp .whlw4/part03 /tmp/p/ && cd /tmp/p && cat part00 part01 part02 part03 > bundle.tar && sha256sum bundle.tar | tee $OUT/bundle_sha.txt
+grep -q "$(cat $REPO/.whlw4/bundle.sha)" $OUT/bundle_sha.txt || { echo "bundle checksum mismatch"; exit 3; }
 mkdir -p b /tmp/site && tar xf bundle.tar -C b && for w in b/*.whl; do python -m zipfile -e "$w" /tmp/site; done
 mkdir -p /tmp/pkg && cp -r $REPO/smdjax /tmp/pkg/ && cp -r $REPO/kernels /tmp/pkg/smdjax/kernels && cp -r $REPO/scenes /tmp/pkg/smdjax/scenes
 export PYTHONPATH=/tmp/pkg:/tmp/site PYTHONUNBUFFERED=1

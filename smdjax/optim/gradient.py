@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Callable
 
 import jax
@@ -191,6 +192,8 @@ class OptimResult:
       waypoints: ``(K, 7)`` its waypoints; deltas: ``(K, 6)`` the best offsets.
       best_world: 0 (the unperturbed world); loss_history: ``(steps, B)`` per-world losses.
       terms: loss terms (c_pos [m], c_ori [rad], ...) of the best iterate; initial_terms: of the first.
+      skipped_steps: updates skipped because the gradient was NaN/inf (``optax.apply_if_finite``);
+        nonzero means the rollout's gradient broke somewhere and is worth a look.
       wall_time: [s].
     """
 
@@ -203,6 +206,7 @@ class OptimResult:
     initial_terms: dict
     terms_history: list
     wall_time: float
+    skipped_steps: int = 0
 
 
 def make_optimizer(config: OptimConfig) -> optax.GradientTransformation:
@@ -297,6 +301,14 @@ def optimize_stage(
         delta = new_delta
     if best_terms is None:
         raise OptimizationError("every iterate had a non-finite loss")
+    skipped = int(opt_state.total_notfinite)
+    if skipped:
+        warnings.warn(
+            f"optimize_stage: {skipped} of {config.steps} updates were skipped because the gradient was "
+            "NaN/inf (check the rollout's gradient, e.g. with jax_debug_nans)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     waypoints = geometry.pose_retract(args[0], jnp.asarray(best_delta))
     poses = interpolate_waypoints(args[1], waypoints, rollout.num_frames)
     return OptimResult(
@@ -309,4 +321,5 @@ def optimize_stage(
         initial_terms=initial_terms,
         terms_history=terms_history,
         wall_time=time.perf_counter() - t0,
+        skipped_steps=skipped,
     )

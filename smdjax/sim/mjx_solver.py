@@ -107,7 +107,7 @@ def solve(m, d, early_exit: bool = False):
         done |= gradient < m.opt.tolerance
         return ~done
 
-    def body(ctx):
+    def iteration(ctx):
         ctx = S._linesearch(m, d, ctx)
         prev_grad, prev_mgrad = ctx.grad, ctx.Mgrad
         ctx = S._update_constraint(m, d, ctx)
@@ -119,6 +119,17 @@ def solve(m, d, early_exit: bool = False):
             beta = beta / jnp.maximum(mujoco.mjMINVAL, jnp.dot(prev_grad, prev_mgrad))
             search = -ctx.Mgrad + jnp.maximum(0, beta) * ctx.search
         return ctx.replace(search=search, solver_niter=ctx.solver_niter + 1)
+
+    def body(ctx):
+        # An iteration from a converged iterate (MJX's own gradient test) is skipped. Its search
+        # direction is ~0, and in float32 the backward pass of MJX's line search then overflows
+        # (Newton steps -deriv_0 / deriv_1 with deriv_1 = mjMINVAL) and returns NaN gradients,
+        # e.g. for every substep after a warm start reached the solution. Double `where`: the
+        # skipped branch runs on a harmless unit direction so its (discarded) backward is finite.
+        converged = S._rescale(m, d, mjx_math.norm(ctx.grad)) < m.opt.tolerance
+        safe = ctx.replace(search=jnp.where(converged, jnp.ones_like(ctx.search), ctx.search))
+        stepped = iteration(safe)
+        return jax.tree_util.tree_map(lambda kept, new: jnp.where(converged, kept, new), ctx, stepped)
 
     qacc = d.qacc_smooth
     if not m.opt.disableflags & DisableBit.WARMSTART:
