@@ -38,6 +38,8 @@ def test_peanuts_episode_runs_on_mjx(tmp_path):
     assert summary["backend"] == "mjx" and summary["task"] == "peanuts"
     assert isinstance(summary["success"], bool) and summary["success_reason"]
     assert summary["iterations"] == OPTIM_STEPS and summary["replans"] == 1
+    # every update used a finite gradient (float32 MJX once gave NaN after the solver converged)
+    assert summary["skipped_gradient_steps"] == 0
     assert np.isfinite(summary["final_c_pos_m"]) and np.isfinite(summary["final_loss"])
     scene = record.instance.scene
     traj = record.executed_trajectory

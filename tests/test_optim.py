@@ -1,7 +1,9 @@
 """Waypoint optimiser: interpolation, and the loss goes down through a tiny Newton rollout."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from conftest import grasp_lift
 
 from smdjax import geometry
@@ -53,3 +55,36 @@ def test_loss_goes_down_through_rollout(scene):
     assert np.isfinite(best)
     assert best < LOSS_DROP * first, (first, best)
     assert result.poses.shape == (frames + 1, 7)
+    assert result.skipped_steps == 0
+
+
+class _NanGradientRollout:
+    """A rollout whose forward pass is finite but whose gradient is NaN (0 * d sqrt(0))."""
+
+    num_worlds, num_frames, num_particles = 1, 4, 3
+
+    def __call__(self, state, rigid_poses, grasp_targets):
+        z = rigid_poses[:, :, 2]
+        broken = 0.0 * jnp.sqrt(z - jax.lax.stop_gradient(z))  # value 0, gradient NaN
+        traj = jnp.broadcast_to(state.particle_q[:, None], (1, self.num_frames + 1, 3, 3)) + broken[..., None, None]
+        return state, traj
+
+
+def test_nan_gradients_are_counted_and_reported_not_silent():
+    rollout = _NanGradientRollout()
+    q = jnp.asarray(np.eye(3, dtype=np.float32)[None] * 0.1)
+    problem = KeypointProblem(
+        rigid_body_points=np.eye(3, dtype=np.float32) * 0.05,
+        deformable_particles=np.arange(3, dtype=np.int32),
+        deformable_offsets=np.zeros((3, 3), np.float32),
+        plane_order=np.arange(3, dtype=np.int32),
+        table_points=np.zeros((1, 3), np.float32),
+    )
+    start = np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0], np.float32)
+    config = OptimConfig(steps=3, num_waypoints=2, restarts=1)
+    targets = np.zeros((1, rollout.num_frames + 1, 0, 4), np.float32)
+    with pytest.warns(RuntimeWarning, match="3 of 3 updates were skipped"):
+        result = optimize_stage(
+            rollout, SimState(q, jnp.zeros_like(q)), start, np.repeat(start[None], 2, 0), targets, problem, config
+        )
+    assert result.skipped_steps == 3

@@ -79,6 +79,7 @@ def test_episode_smoke_runs_all_stages(observation):
     for key in ("success", "final_c_pos_m", "final_c_ori_deg", "iterations", "wall_time_s"):
         assert key in s
     assert np.isfinite(s["final_c_pos_m"]) and s["iterations"] == 2 + 1
+    assert s["skipped_gradient_steps"] == 0  # every update had a finite gradient through Newton
     # robot B's arm base was placed from the demonstration, and the report uses that base
     assert s["arm_base_placement"]["reachable_fraction"] == 1.0
     assert np.allclose(s["arm_reachability"]["arm_base_pose"], s["arm_base_placement"]["arm_base_pose"], atol=1e-6)

@@ -204,3 +204,13 @@ def test_peanuts_carry_and_pour_primitives_follow_the_demonstration():
     assert pour.shape == (fr["pour"] + fr["settle"] + 1, 7)
     np.testing.assert_allclose(pour[-1, :3], poses[-1, :3], atol=1e-5)
     assert abs(abs(float(np.dot(pour[-1, 3:], poses[-1, 3:]))) - 1.0) < 1e-5, "the demonstration's pouring tilt"
+
+
+def test_peanuts_plan_lifts_the_opening_as_high_as_the_demonstration():
+    """The stage file's lift of the bag opening and the task's ``lift_height`` (used by the
+    demonstration) are one number: C_sparse is taken from the demonstration's lifted opening, and at
+    0.11 m the held edge sat in the pour and kicked the last peanut out (docs/results.md)."""
+    from smdjax.tasks.common import load_stages
+
+    lift = next(s for s in load_stages("peanuts") if s["name"] == "lift_bag_opening")
+    assert lift["params"]["height_m"] == pytest.approx(get_task("peanuts").default_config()["lift_height"])

@@ -53,7 +53,7 @@ DEFAULT_CONFIG = {
     "pour_tilt_deg": 35.0,  # pouring tilt (lip down)
     "pour_depth": 0.06,  # lip inside the opening while pouring [m]
     "pour_height": 0.045,  # lip height while pouring [m]
-    "lift_height": 0.11,  # robot A's lift of the opening [m]
+    "lift_height": 0.14,  # robot A's lift of the opening [m] (see docs/results.md: 0.11 put the held edge in the pour)
     "grasp_count": 3,  # particles robot A holds at the middle of the opening
     "frames": {"ready": 6, "sweep": 24, "tilt": 10, "carry": 25, "pour": 20, "settle": 20},
     "rigid_mesh": None,  # optional user meshes (see smdjax.tasks.common.user_meshes)
