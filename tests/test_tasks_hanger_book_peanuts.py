@@ -208,8 +208,8 @@ def test_peanuts_carry_and_pour_primitives_follow_the_demonstration():
 
 def test_peanuts_plan_lifts_the_opening_as_high_as_the_demonstration():
     """The stage file's lift of the bag opening and the task's ``lift_height`` (used by the
-    demonstration) are one number: C_sparse is taken from the demonstration's lifted opening, and at
-    0.11 m the held edge sat in the pour and kicked the last peanut out (docs/results.md)."""
+    demonstration) are one number: C_sparse is taken from the demonstration's lifted opening, so a
+    plan that lifts it to another height pours against a different opening (docs/results.md)."""
     from smdjax.tasks.common import load_stages
 
     lift = next(s for s in load_stages("peanuts") if s["name"] == "lift_bag_opening")

@@ -51,9 +51,9 @@ DEFAULT_CONFIG = {
     "sweep_floor_height": 0.0005,  # height of the floor's top surface while sweeping [m]
     "tilt_back_deg": 20.0,  # carrying tilt (lip up)
     "pour_tilt_deg": 35.0,  # pouring tilt (lip down)
-    "pour_depth": 0.06,  # lip inside the opening while pouring [m]
+    "pour_depth": 0.08,  # lip inside the opening while pouring [m] (0.06: under the held edge, docs/results.md)
     "pour_height": 0.045,  # lip height while pouring [m]
-    "lift_height": 0.14,  # robot A's lift of the opening [m] (see docs/results.md: 0.11 put the held edge in the pour)
+    "lift_height": 0.11,  # robot A's lift of the opening [m]
     "grasp_count": 3,  # particles robot A holds at the middle of the opening
     "frames": {"ready": 6, "sweep": 24, "tilt": 10, "carry": 25, "pour": 20, "settle": 20},
     "rigid_mesh": None,  # optional user meshes (see smdjax.tasks.common.user_meshes)
