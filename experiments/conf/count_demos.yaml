@@ -1,8 +1,8 @@
 # python experiments/count_demos.py task=racket seeds=20
 defaults:
   - _self_
+  - task: racket   # conf/task/<name>.yaml (a config group, as in config.yaml): task=peanuts picks another
   - override hydra/job_logging: stdout
-task: racket
 seeds: 20
 first_seed: 0
 backend: newton
