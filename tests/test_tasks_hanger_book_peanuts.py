@@ -208,7 +208,7 @@ def test_peanuts_carry_and_pour_primitives_follow_the_demonstration():
 
 def test_peanuts_plan_lifts_the_opening_as_high_as_the_demonstration():
     """The stage file's lift of the bag opening and the task's ``lift_height`` (used by the
-    demonstration) are one number: C_sparse is taken from the demonstration's lifted opening, so a
+    demonstration) must agree: C_sparse is taken from the demonstration's lifted opening, so a
     plan that lifts it to another height pours against a different opening (docs/results.md)."""
     from smdjax.tasks.common import load_stages
 

@@ -51,7 +51,7 @@ DEFAULT_CONFIG = {
     "sweep_floor_height": 0.0005,  # height of the floor's top surface while sweeping [m]
     "tilt_back_deg": 20.0,  # carrying tilt (lip up)
     "pour_tilt_deg": 35.0,  # pouring tilt (lip down)
-    "pour_depth": 0.06,  # lip inside the opening while pouring [m] (0.08: seed 0 passes, others fail; docs/results.md)
+    "pour_depth": 0.06,  # lip inside the opening while pouring [m] (0.08: seed 0 ok, less robust; docs/results.md)
     "pour_height": 0.045,  # lip height while pouring [m]
     "lift_height": 0.11,  # robot A's lift of the opening [m]
     "grasp_count": 3,  # particles robot A holds at the middle of the opening
