@@ -119,6 +119,54 @@ def test_success_check_peanuts():
     assert n + k == inst.scene.num_particles
 
 
+def test_peanuts_inside_next_to_the_seams():
+    """A peanut on the bottom layer in the cell-wide strip along the closed end or a side seam is
+    inside: the top faces there share the stitched vertices (once counted outside)."""
+    task = get_task("peanuts")
+    inst = task.build(SMALL, 0)
+    rest = np.asarray(inst.scene.cloth.vertices, np.float64)
+    size = inst.extras["bag_size"]
+    cell = SMALL["cell_size"]
+    radius = task.default_config()["peanut_radius"]
+    k = np.asarray(inst.scene.loose_particles).shape[0]
+    # half a cell from the closed end (x = 0) and from the side seam (y = width / 2); the rest mid-bag
+    local = np.stack([np.linspace(0.3, 0.7, k) * size["length"], np.zeros(k), np.full(k, radius)], 1)
+    local[0, :2] = 0.5 * cell, 0.0
+    local[1, :2] = 0.5 * size["length"], 0.5 * size["width"] - 0.5 * cell
+    frame = np.asarray(task_frame(inst), np.float64)
+    lifted = _lift_upper("peanuts", inst, rest)
+    report = task.success(inst, np.concatenate([lifted, transform_points_np(frame, local)]), inst.rigid_initial_pose)
+    assert report.success, report.reason
+    # beyond the side seam is outside
+    local[1, 1] = 0.5 * size["width"] + 2.0 * task.default_config()["success"]["tolerance"]
+    report = task.success(inst, np.concatenate([lifted, transform_points_np(frame, local)]), inst.rigid_initial_pose)
+    assert report.metrics["inside_count"] == k - 1
+
+
+def test_peanuts_grasp_and_lift_options():
+    """``grasp_offset`` moves robot A's held particles along the opening; ``lift_pull`` moves the lift
+    towards the closed end in the demonstration and in the pipeline's lift stage alike."""
+    task = get_task("peanuts")
+    base = task.build(dict(SMALL, grasp_count=1), 0)
+    opening = list(np.asarray(base.regions["opening_top"]))
+    assert set(base.scene.grasp_indices) <= set(opening)
+    shifted = task.build(dict(SMALL, grasp_count=1, grasp_offset=0.3), 0)
+    y = lambda inst: inst.scene.cloth.vertices[inst.scene.grasp_indices, 1].mean()  # noqa: E731
+    assert len(shifted.scene.grasp_indices) == 1 and set(shifted.scene.grasp_indices) <= set(opening)
+    assert y(shifted) > y(base) + 0.01
+    with pytest.raises(ValueError, match="grasp_count"):
+        task.build(dict(SMALL, grasp_count=len(opening) + 1), 0)
+    pulled = task.build(dict(SMALL, lift_pull=0.05), 0)
+    _, demo_targets = task.demo_trajectory(pulled)
+    lift = task.lift_targets(pulled, 10)
+    bag = np.asarray(pulled.extras["bag_pose"], np.float64)
+    inv = common.inverse(bag)
+    start = transform_points_np(inv, pulled.scene.cloth.vertices[pulled.scene.grasp_indices])
+    for final in (demo_targets[-1, :, :3], lift[-1, :, :3]):
+        moved = transform_points_np(inv, final) - start
+        np.testing.assert_allclose(moved.mean(0), [-0.05, 0.0, task.default_config()["lift_height"]], atol=1e-6)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["hanger", "book"])
 def test_demonstration_succeeds(name):

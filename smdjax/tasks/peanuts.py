@@ -54,7 +54,9 @@ DEFAULT_CONFIG = {
     "pour_depth": 0.06,  # lip inside the opening while pouring [m] (0.08: seed 0 ok, less robust; docs/results.md)
     "pour_height": 0.045,  # lip height while pouring [m]
     "lift_height": 0.11,  # robot A's lift of the opening [m]
+    "lift_pull": 0.0,  # ... and its move towards the closed end [m] (<0: out over the scoop)
     "grasp_count": 3,  # particles robot A holds at the middle of the opening
+    "grasp_offset": 0.0,  # ... shifted along the opening by this fraction of the bag's width (+: bag +y)
     "frames": {"ready": 6, "sweep": 24, "tilt": 10, "carry": 25, "pour": 20, "settle": 20},
     "rigid_mesh": None,  # optional user meshes (see smdjax.tasks.common.user_meshes)
     "deformable_mesh": None,
@@ -72,6 +74,40 @@ DEFAULT_CONFIG = {
         "tolerance": 0.01,  # slack of the outline and layer tests [m]
     },
 }
+
+
+def _opening_grasp(mesh, count: int, offset: float) -> np.ndarray:
+    """Indices ``(count,)`` of the opening's top-edge particles robot A holds: ``count`` consecutive
+    ones centred ``offset`` (a fraction of the bag's width, signed along bag +y) from the middle."""
+    opening = np.asarray(mesh.regions["opening_top"])
+    count = int(count)
+    if not 1 <= count <= len(opening):
+        raise ValueError(f"peanuts: grasp_count must be in [1, {len(opening)}] (the opening's top edge), got {count}")
+    # order along the edge by template v (0..1 across the width)
+    ordered = opening[np.argsort(mesh.template[opening, 1], kind="stable")]
+    centre = (0.5 + float(offset)) * (len(ordered) - 1)
+    start = int(np.clip(round(centre - 0.5 * (count - 1)), 0, len(ordered) - count))
+    return np.asarray(ordered[start : start + count], np.int32)
+
+
+def _layer_faces(instance: TaskInstance) -> tuple[np.ndarray, np.ndarray]:
+    """``(top_faces, bottom_faces)`` of the bag for the layer test.
+
+    The stitched seam vertices are shared by both layers and belong to region ``bottom`` only
+    (:func:`smdjax.scenes.cloth.make_pocket`). A top face is one with a vertex of the top layer alone;
+    requiring all three vertices in ``top`` would drop the top faces along the three seams, a cell
+    wide strip (4 cm at the default resolution) where a peanut on the bottom layer, under the top
+    layer, was counted outside (measured: seed 0, a peanut 2.6 cm from the closed end).
+    """
+    faces = np.asarray(instance.scene.cloth.faces)
+    n = instance.scene.cloth.num_particles
+    top_only = np.zeros(n, bool)
+    top_only[instance.regions["top"]] = True
+    top_only[instance.regions["bottom"]] = False
+    in_bottom = np.zeros(n, bool)
+    in_bottom[instance.regions["bottom"]] = True
+    is_top = np.any(top_only[faces], axis=1)
+    return faces[is_top], faces[~is_top & np.all(in_bottom[faces], axis=1)]
 
 
 @register("peanuts")
@@ -114,9 +150,7 @@ class PeanutsTask:
         pile = transform_points_np(bag_pose, pile_local_pts)
         pile_extent = float(np.max(np.abs(pile_local_pts[:, 0] - pile_local[0]))) + cfg["peanut_radius"]
 
-        opening = mesh.regions["opening_top"]
-        mid, k = len(opening) // 2, int(cfg["grasp_count"])
-        grasp = np.asarray(opening[max(0, mid - k // 2) : max(0, mid - k // 2) + k], np.int32)
+        grasp = _opening_grasp(mesh, cfg["grasp_count"], cfg["grasp_offset"])
 
         cloth = ClothSpec(
             vertices=vertices,
@@ -173,8 +207,17 @@ class PeanutsTask:
     def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
         """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift straight up by ``height`` [m]
         (default ``config.lift_height``); used by the pipeline's auxiliary lift stages."""
-        height = instance.extras["config"]["lift_height"] if height is None else height
-        return common.lift_targets(instance, num_frames, height)
+        cfg = instance.extras["config"]
+        height = cfg["lift_height"] if height is None else height
+        rest = np.asarray(instance.scene.cloth.vertices, np.float64)[np.asarray(instance.scene.grasp_indices)]
+        lifted = self._lift(instance, height)
+        return common.grasp_schedule(rest, [(0, np.zeros(3), 1.0), (int(num_frames), lifted, 1.0)])
+
+    def _lift(self, instance: TaskInstance, height: float) -> np.ndarray:
+        """World offset ``(3,)`` [m] of robot A's held particles: ``height`` up and ``config.lift_pull``
+        towards the bag's closed end (bag -x)."""
+        pull = instance.extras["config"]["lift_pull"]
+        return common.quat_rotate_np(instance.extras["bag_pose"][3:], np.array([-pull, 0.0, height]))
 
     def _start_x(self, instance) -> float:
         return float(instance.extras["scoop_start_x"])
@@ -227,7 +270,7 @@ class PeanutsTask:
             [fr["ready"], fr["sweep"], fr["tilt"], fr["carry"], fr["pour"], fr["settle"]],
         )
         rest = instance.scene.cloth.vertices[instance.scene.grasp_indices]
-        lift = common.quat_rotate_np(instance.extras["bag_pose"][3:], np.array([0.0, 0.0, cfg["lift_height"]]))
+        lift = self._lift(instance, cfg["lift_height"])
         wait = fr["ready"] + fr["sweep"] + fr["tilt"]
         targets = common.grasp_schedule(
             rest,
@@ -305,12 +348,7 @@ class PeanutsTask:
         inv = common.inverse(self.deformable_frame(q[:n], instance).astype(np.float64))
         local = transform_points_np(inv, q)
         cloth_q, peanuts = local[:n], local[n:]
-        faces = instance.scene.cloth.faces
-        member = np.zeros((2, n), bool)
-        member[0, instance.regions["top"]] = True
-        member[1, instance.regions["bottom"]] = True
-        top_faces = faces[np.all(member[0][faces], axis=1)]
-        bottom_faces = faces[np.all(member[1][faces], axis=1)]
+        top_faces, bottom_faces = _layer_faces(instance)
         x, y = peanuts[:, 0], peanuts[:, 1]
         in_outline = (x >= -tol) & (x <= size["length"] + tol) & (np.abs(y) <= 0.5 * size["width"] + tol)
         inside = in_outline & common.between_layers(peanuts, cloth_q, top_faces, bottom_faces, tol)
