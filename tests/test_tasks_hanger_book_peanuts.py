@@ -144,16 +144,13 @@ def test_peanuts_inside_next_to_the_seams():
 
 
 def test_peanuts_grasp_and_lift_options():
-    """``grasp_offset`` moves robot A's held particles along the opening; ``lift_pull`` moves the lift
-    towards the closed end in the demonstration and in the pipeline's lift stage alike."""
+    """Robot A holds ``grasp_count`` particles of the opening's top edge (a clear error beyond the
+    edge); ``lift_pull`` moves the lift towards the closed end in the demonstration and in the
+    pipeline's lift stage alike."""
     task = get_task("peanuts")
-    base = task.build(dict(SMALL, grasp_count=1), 0)
+    base = task.build(SMALL, 0)
     opening = list(np.asarray(base.regions["opening_top"]))
     assert set(base.scene.grasp_indices) <= set(opening)
-    shifted = task.build(dict(SMALL, grasp_count=1, grasp_offset=0.3), 0)
-    y = lambda inst: inst.scene.cloth.vertices[inst.scene.grasp_indices, 1].mean()  # noqa: E731
-    assert len(shifted.scene.grasp_indices) == 1 and set(shifted.scene.grasp_indices) <= set(opening)
-    assert y(shifted) > y(base) + 0.01
     with pytest.raises(ValueError, match="grasp_count"):
         task.build(dict(SMALL, grasp_count=len(opening) + 1), 0)
     pulled = task.build(dict(SMALL, lift_pull=0.05), 0)

@@ -56,7 +56,6 @@ DEFAULT_CONFIG = {
     "lift_height": 0.11,  # robot A's lift of the opening [m]
     "lift_pull": 0.0,  # ... and its move towards the closed end [m] (<0: out over the scoop)
     "grasp_count": 3,  # particles robot A holds at the middle of the opening
-    "grasp_offset": 0.0,  # ... shifted along the opening by this fraction of the bag's width (+: bag +y)
     "frames": {"ready": 6, "sweep": 24, "tilt": 10, "carry": 25, "pour": 20, "settle": 20},
     "rigid_mesh": None,  # optional user meshes (see smdjax.tasks.common.user_meshes)
     "deformable_mesh": None,
@@ -76,16 +75,16 @@ DEFAULT_CONFIG = {
 }
 
 
-def _opening_grasp(mesh, count: int, offset: float) -> np.ndarray:
-    """Indices ``(count,)`` of the opening's top-edge particles robot A holds: ``count`` consecutive
-    ones centred ``offset`` (a fraction of the bag's width, signed along bag +y) from the middle."""
+def _opening_grasp(mesh, count: int) -> np.ndarray:
+    """Indices ``(count,)`` of the opening's top-edge particles robot A holds in the demonstration:
+    ``count`` consecutive ones at the middle of the edge."""
     opening = np.asarray(mesh.regions["opening_top"])
     count = int(count)
     if not 1 <= count <= len(opening):
         raise ValueError(f"peanuts: grasp_count must be in [1, {len(opening)}] (the opening's top edge), got {count}")
     # order along the edge by template v (0..1 across the width)
     ordered = opening[np.argsort(mesh.template[opening, 1], kind="stable")]
-    centre = (0.5 + float(offset)) * (len(ordered) - 1)
+    centre = 0.5 * (len(ordered) - 1)
     start = int(np.clip(round(centre - 0.5 * (count - 1)), 0, len(ordered) - count))
     return np.asarray(ordered[start : start + count], np.int32)
 
@@ -150,7 +149,7 @@ class PeanutsTask:
         pile = transform_points_np(bag_pose, pile_local_pts)
         pile_extent = float(np.max(np.abs(pile_local_pts[:, 0] - pile_local[0]))) + cfg["peanut_radius"]
 
-        grasp = _opening_grasp(mesh, cfg["grasp_count"], cfg["grasp_offset"])
+        grasp = _opening_grasp(mesh, cfg["grasp_count"])
 
         cloth = ClothSpec(
             vertices=vertices,
@@ -205,8 +204,9 @@ class PeanutsTask:
 
     # ------------------------------------------------------------ trajectories
     def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
-        """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift straight up by ``height`` [m]
-        (default ``config.lift_height``); used by the pipeline's auxiliary lift stages."""
+        """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift by ``height`` [m] (default
+        ``config.lift_height``) and ``config.lift_pull`` [m] towards the closed end (0: straight up),
+        smoothly, held throughout, as in the demonstration; used by the pipeline's auxiliary lift stages."""
         cfg = instance.extras["config"]
         height = cfg["lift_height"] if height is None else height
         rest = np.asarray(instance.scene.cloth.vertices, np.float64)[np.asarray(instance.scene.grasp_indices)]
