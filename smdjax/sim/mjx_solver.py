@@ -97,14 +97,17 @@ def solve(m, d, early_exit: bool = False):
     from mujoco.mjx._src import solver as S
     from mujoco.mjx._src.types import DisableBit, SolverType
 
+    def gradient_converged(ctx):
+        # MJX's own gradient test (rescaled gradient norm below the tolerance)
+        return S._rescale(m, d, mjx_math.norm(ctx.grad)) < m.opt.tolerance
+
     def cond(ctx):
         if not early_exit:
             return jnp.asarray(True)
         improvement = S._rescale(m, d, ctx.prev_cost - ctx.cost)
-        gradient = S._rescale(m, d, mjx_math.norm(ctx.grad))
         done = ctx.solver_niter >= m.opt.iterations
         done |= improvement < m.opt.tolerance
-        done |= gradient < m.opt.tolerance
+        done |= gradient_converged(ctx)
         return ~done
 
     def iteration(ctx):
@@ -121,12 +124,12 @@ def solve(m, d, early_exit: bool = False):
         return ctx.replace(search=search, solver_niter=ctx.solver_niter + 1)
 
     def body(ctx):
-        # An iteration from a converged iterate (MJX's own gradient test) is skipped. Its search
+        # An iteration from a converged iterate (gradient_converged) is skipped. Its search
         # direction is ~0, and in float32 the backward pass of MJX's line search then overflows
         # (Newton steps -deriv_0 / deriv_1 with deriv_1 = mjMINVAL) and returns NaN gradients,
         # e.g. for every substep after a warm start reached the solution. Double `where`: the
         # skipped branch runs on a harmless unit direction so its (discarded) backward is finite.
-        converged = S._rescale(m, d, mjx_math.norm(ctx.grad)) < m.opt.tolerance
+        converged = gradient_converged(ctx)
         safe = ctx.replace(search=jnp.where(converged, jnp.ones_like(ctx.search), ctx.search))
         stepped = iteration(safe)
         return jax.tree_util.tree_map(lambda kept, new: jnp.where(converged, kept, new), ctx, stepped)
