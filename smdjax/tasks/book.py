@@ -179,9 +179,7 @@ class BookTask:
         ``config.lift_pull`` towards the bottom, smoothly, held throughout (the demonstration's lift)."""
         cfg = instance.extras["config"]
         height = cfg["lift_height"] if height is None else height
-        lifted = common.quat_rotate_np(instance.extras["backpack_pose"][3:], np.array([-cfg["lift_pull"], 0.0, height]))
-        rest = np.asarray(instance.scene.cloth.vertices, np.float64)[np.asarray(instance.scene.grasp_indices)]
-        return common.grasp_schedule(rest, [(0, np.zeros(3), 1.0), (int(num_frames), lifted, 1.0)])
+        return common.lift_targets(instance, num_frames, height, cfg["lift_pull"], instance.extras["backpack_pose"][3:])
 
     def rigid_primitive(
         self, instance: TaskInstance, operation: str, start_pose: np.ndarray, params: dict | None = None

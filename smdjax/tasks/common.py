@@ -153,14 +153,20 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return r, cb - r @ ca
 
 
-def lift_targets(instance, num_frames: int, height: float) -> np.ndarray:
-    """Grasp targets ``(num_frames + 1, G, 4)``: lift the instance's grasped particles straight up
-    by ``height`` [m] (world z) from their initial positions, smoothly, held throughout.
+def lift_targets(
+    instance, num_frames: int, height: float, pull: float = 0.0, frame_quat: np.ndarray | None = None
+) -> np.ndarray:
+    """Grasp targets ``(num_frames + 1, G, 4)``: move the instance's grasped particles from their
+    initial positions by ``height`` [m] up and ``pull`` [m] along -x of the object frame whose
+    orientation is ``frame_quat (4,)`` (xyzw; None: world axes), smoothly, held throughout.
 
     The pipeline's auxiliary "grasp_lift" stages call this through ``Task.lift_targets``.
     """
+    offset = np.array([-pull, 0.0, height])
+    if frame_quat is not None:
+        offset = quat_rotate_np(frame_quat, offset)
     rest = np.asarray(instance.scene.cloth.vertices, np.float64)[np.asarray(instance.scene.grasp_indices)]
-    return grasp_schedule(rest, [(0, np.zeros(3), 1.0), (int(num_frames), np.array([0.0, 0.0, height]), 1.0)])
+    return grasp_schedule(rest, [(0, np.zeros(3), 1.0), (int(num_frames), offset, 1.0)])
 
 
 def fit_frame(

@@ -183,10 +183,7 @@ class HangerTask:
         along the shirt's hem-to-collar axis, smoothly, held throughout (the demonstration's lift)."""
         cfg = instance.extras["config"]
         height = cfg["lift_height"] if height is None else height
-        shirt_pose = instance.extras["shirt_pose"]
-        lifted = common.quat_rotate_np(shirt_pose[3:], np.array([-cfg["lift_pull"], 0.0, height]))
-        rest = np.asarray(instance.scene.cloth.vertices, np.float64)[np.asarray(instance.scene.grasp_indices)]
-        return common.grasp_schedule(rest, [(0, np.zeros(3), 1.0), (int(num_frames), lifted, 1.0)])
+        return common.lift_targets(instance, num_frames, height, cfg["lift_pull"], instance.extras["shirt_pose"][3:])
 
     def demo_final_pose(self, instance: TaskInstance) -> np.ndarray:
         """Hanger pose at the end of the scripted insertion (flat, centred, neck under the collar)."""

@@ -209,9 +209,7 @@ class PeanutsTask:
         smoothly, held throughout, as in the demonstration; used by the pipeline's auxiliary lift stages."""
         cfg = instance.extras["config"]
         height = cfg["lift_height"] if height is None else height
-        rest = np.asarray(instance.scene.cloth.vertices, np.float64)[np.asarray(instance.scene.grasp_indices)]
-        lifted = self._lift(instance, height)
-        return common.grasp_schedule(rest, [(0, np.zeros(3), 1.0), (int(num_frames), lifted, 1.0)])
+        return common.lift_targets(instance, num_frames, height, cfg["lift_pull"], instance.extras["bag_pose"][3:])
 
     def _lift(self, instance: TaskInstance, height: float) -> np.ndarray:
         """World offset ``(3,)`` [m] of robot A's held particles: ``height`` up and ``config.lift_pull``
