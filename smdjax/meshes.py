@@ -2,13 +2,19 @@
 
 Researchers bring their own objects as mesh files (OBJ, STL, PLY, GLB; read with trimesh).
 :func:`load_mesh` converts units and the up axis to smdjax's convention (metres, z up) and
-rejects broken meshes with a :class:`MeshError` that says what is wrong. :func:`rigid_from_mesh`
-turns a mesh into a kinematic :class:`~smdjax.sim.base.RigidSpec` (area-sampled surface points,
-a few oriented boxes as collision primitives); :func:`cloth_from_mesh` turns one into a
-:class:`~smdjax.scenes.cloth.ClothMesh` (resampled to a simulable particle count, template
-coordinates from a planar parametrisation, skeleton points by farthest point sampling).
+rejects broken meshes with a :class:`MeshError` that says what is wrong.
 
-All functions are pure: same inputs and seed, same outputs.
+* Rigid: :func:`align_rigid_mesh` puts the mesh into its family's body frame (registered to the
+  task's procedural reference shape, so the modelling direction of the file does not matter) and
+  :func:`rigid_from_mesh` turns it into a kinematic :class:`~smdjax.sim.base.RigidSpec`
+  (area-sampled surface points, a few oriented boxes as collision primitives).
+* Deformable: :func:`cloth_from_mesh` turns a mesh into a :class:`~smdjax.scenes.cloth.ClothMesh`
+  (resampled to a simulable particle count, laid out flat with an opening towards +x, template
+  coordinates, skeleton points by farthest point sampling) with named regions found on the
+  geometry (:func:`automatic_regions`) or set by the user (:func:`select_region`).
+
+A task config names user meshes with a spec (:func:`check_mesh_spec` lists the keys). All
+functions are pure: same inputs and seed, same outputs.
 """
 
 from __future__ import annotations
@@ -356,24 +362,165 @@ def _resample(mesh: TriangleMesh, target: int) -> tuple[np.ndarray, np.ndarray]:
     return v, f.astype(np.int32)
 
 
+# --------------------------------------------------------------------------------------------
+# Deformable regions: found on an open mesh, or set by the user
+# --------------------------------------------------------------------------------------------
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Loops of a mesh's open edges (edges of one face): ``[(L_k,) vertex ids in walking order]``,
+    longest first. A closed (watertight) mesh has none; a bag with one opening has one."""
+    f = np.asarray(faces, np.int64)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    uniq, count = np.unique(edges, axis=0, return_counts=True)
+    open_edges = uniq[count == 1]
+    neighbours: dict[int, list[int]] = {}
+    for a, b in open_edges.tolist():
+        neighbours.setdefault(a, []).append(b)
+        neighbours.setdefault(b, []).append(a)
+    loops, seen = [], set()
+    for start in sorted(neighbours):
+        if start in seen:
+            continue
+        loop, prev, cur = [start], -1, start
+        seen.add(start)
+        while True:
+            nxt = [n for n in neighbours[cur] if n != prev and n not in seen]
+            if not nxt:
+                break
+            prev, cur = cur, nxt[0]
+            loop.append(cur)
+            seen.add(cur)
+        loops.append(np.asarray(loop, np.int64))
+    return sorted(loops, key=len, reverse=True)
+
+
+# An opening is one-sided when its centroid lies this share of the cloth's length off the cloth's
+# centroid (a bag's mouth); a flat sheet's boundary loop surrounds its centroid and is no opening.
+OPENING_OFFSET_SHARE = 0.2
+
+
+def opening_loop(local: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
+    """The opening of a cloth laid out flat: its longest boundary loop if that loop lies to one
+    side of the cloth (see :data:`OPENING_OFFSET_SHARE`), else None (a closed mesh, a flat sheet)."""
+    loops = boundary_loops(faces)
+    if not loops:
+        return None
+    offset = np.linalg.norm(local[loops[0]].mean(0)[:2] - local.mean(0)[:2])
+    return loops[0] if offset >= OPENING_OFFSET_SHARE * np.ptp(local[:, 0]) else None
+
+
+def _yaw_matrix(direction_xy: np.ndarray) -> np.ndarray:
+    """Rotation about z taking the xy direction ``direction_xy (2,)`` to +x."""
+    c, s = direction_xy / np.linalg.norm(direction_xy)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _order_across(ids: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """``ids`` sorted by their y in the laid-out frame (across the opening, -y to +y)."""
+    ids = np.unique(np.asarray(ids, np.int64))
+    return ids[np.argsort(local[ids, 1], kind="stable")].astype(np.int32)
+
+
+def automatic_regions(local: np.ndarray, faces: np.ndarray, opening: np.ndarray | None = None) -> dict:
+    """Regions of a cloth laid out flat (``local (V, 3)`` [m], thickness along z, lowest at z = 0).
+
+    Always: ``all``; ``top`` / ``bottom`` (vertices above / at or below the mid plane of the
+    thickness); ``boundary`` (vertices on open edges). With an ``opening`` (the vertex loop of a
+    bag's opening, at +x; see :func:`opening_loop`): ``opening`` (the loop),
+    ``opening_top`` / ``opening_bottom`` (its vertices in each layer, ordered -y to +y),
+    ``closed_end`` (the vertices within half an edge length of the far end, x = 0), and the aliases
+    ``front`` = ``top``, ``back`` = ``bottom`` (the layer that faces up is the front panel).
+    """
+    v = np.asarray(local)
+    mid = 0.5 * (v[:, 2].min() + v[:, 2].max())
+    top = np.flatnonzero(v[:, 2] > mid).astype(np.int32)
+    bottom = np.flatnonzero(v[:, 2] <= mid).astype(np.int32)
+    loops = boundary_loops(faces)
+    regions = {
+        "all": np.arange(v.shape[0], dtype=np.int32),
+        "top": top,
+        "bottom": bottom,
+        "boundary": np.unique(np.concatenate(loops)).astype(np.int32) if loops else np.zeros(0, np.int32),
+    }
+    if opening is None:
+        return regions
+    is_top = np.zeros(v.shape[0], bool)
+    is_top[top] = True
+    f = np.asarray(faces)
+    edge = float(np.median(np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)))
+    regions.update(
+        opening=opening.astype(np.int32),
+        opening_top=_order_across(opening[is_top[opening]], v),
+        opening_bottom=_order_across(opening[~is_top[opening]], v),
+        closed_end=_order_across(np.flatnonzero(v[:, 0] <= v[:, 0].min() + 0.5 * edge), v),
+        front=top,
+        back=bottom,
+    )
+    return regions
+
+
+REGION_RULE_KEYS = ("ids", "box")
+
+
+def select_region(rule, file_vertices: np.ndarray, source_vertices: np.ndarray | None, name: str) -> np.ndarray:
+    """Particle ids ``(K,)`` of one user region rule.
+
+    Args:
+      rule: a list of vertex ids of the mesh FILE (``[3, 17, ...]`` or ``{"ids": [...]}``; each is
+        mapped to the nearest particle of the resampled cloth), or ``{"box": [[x0, y0, z0],
+        [x1, y1, z1]]}``: the particles inside that box, in the file's coordinates after unit and
+        up-axis conversion [m].
+      file_vertices: ``(P, 3)`` [m] the cloth's particles in the file's coordinates.
+      source_vertices: ``(V, 3)`` [m] the file's vertices (for ``ids``).
+      name: region name (for errors).
+    """
+    if isinstance(rule, (list, tuple)):
+        rule = {"ids": list(rule)}
+    if not isinstance(rule, dict) or len(rule) != 1 or next(iter(rule)) not in REGION_RULE_KEYS:
+        raise MeshError(
+            f"regions.{name}: {rule!r} is not a region rule; use a list of vertex ids, {{'ids': [...]}} or "
+            "{'box': [[x0, y0, z0], [x1, y1, z1]]}"
+        )
+    if "ids" in rule:
+        ids = np.asarray(rule["ids"])
+        if ids.size == 0 or ids.dtype.kind not in "iu" or ids.min() < 0 or ids.max() >= len(source_vertices):
+            raise MeshError(
+                f"regions.{name}: vertex ids must be integers in [0, {len(source_vertices)}), got {rule['ids']}"
+            )
+        d2 = ((source_vertices[ids][:, None] - file_vertices[None]) ** 2).sum(-1)
+        chosen = np.argmin(d2, axis=1)
+        return chosen[np.sort(np.unique(chosen, return_index=True)[1])].astype(np.int32)
+    box = np.asarray(rule["box"], np.float64)
+    if box.shape != (2, 3) or not np.all(np.isfinite(box)) or np.any(box[0] > box[1]):
+        raise MeshError(
+            f"regions.{name}: box must be [[x0, y0, z0], [x1, y1, z1]] with x0 <= x1 etc., got {rule['box']}"
+        )
+    inside = np.all((file_vertices >= box[0]) & (file_vertices <= box[1]), axis=1)
+    if not inside.any():
+        raise MeshError(f"regions.{name}: no particle of the cloth lies inside the box {box.tolist()} [m]")
+    return np.flatnonzero(inside).astype(np.int32)
+
+
 def cloth_from_mesh(
     mesh: TriangleMesh,
     target_particles: int = DEFAULT_CLOTH_PARTICLES,
     num_skeleton: int = DEFAULT_SKELETON_POINTS,
     family: str = "user",
+    regions: dict | None = None,
 ) -> ClothMesh:
     """A simulable cloth from a (surface) mesh.
 
-    The mesh is subdivided or vertex-clustered to about ``target_particles`` vertices, moved so
-    that its oriented bounding box is centred on the origin in x, y with its lowest point on z = 0,
-    and rotated so its two largest principal axes lie along x, y (laid out flat). Template
-    coordinates are the vertices' normalised coordinates in that frame (``[0, 1]^3``; a planar
-    parametrisation for flat garments, normalised bounding-box coordinates otherwise). Skeleton
-    points are ``num_skeleton`` farthest-point samples (started at the vertex nearest the
-    template origin, so the order is deterministic).
+    The mesh is subdivided or vertex-clustered to about ``target_particles`` vertices and laid out
+    flat: its two largest principal axes along x, y, its thickness along z, its lowest point on
+    z = 0. A bag (a mesh with an opening, :func:`opening_loop`) is then turned about z so that its
+    opening faces +x, and moved so that its far (closed) end is at x = 0, centred in y: the frame of
+    the procedural bags. Any other mesh is centred on the origin in x, y. Template coordinates are
+    the vertices' normalised coordinates in that frame (``[0, 1]^3``). Skeleton points are
+    ``num_skeleton`` farthest-point samples (started at the vertex nearest the template origin,
+    so the order is deterministic).
 
-    Regions: ``all``; ``boundary`` (vertices on open edges, ordered by index); ``top`` / ``bottom``
-    (vertices above / below the mid plane of the thickness axis).
+    Regions: those of :func:`automatic_regions`, then the user's ``regions`` (name -> rule, see
+    :func:`select_region`), which add to them or replace them. Regions named ``opening*`` and
+    ``closed_end`` are ordered across the bag (-y to +y).
     """
     from .geometry import farthest_point_sampling
 
@@ -381,6 +528,11 @@ def cloth_from_mesh(
     centre, axes = principal_frame(v, f)
     local = (v - centre) @ axes
     local[:, 2] -= local[:, 2].min()
+    opening = opening_loop(local, f)
+    if opening is not None:
+        local = local @ _yaw_matrix(local[opening].mean(0)[:2] - local.mean(0)[:2]).T
+        local[:, 0] -= local[:, 0].min()
+        local[:, 1] -= 0.5 * (local[:, 1].min() + local[:, 1].max())
     lo, hi = local.min(0), local.max(0)
     extent = np.where(hi - lo > 1e-9, hi - lo, 1.0)
     template = (local - lo) / extent
@@ -389,21 +541,176 @@ def cloth_from_mesh(
     start = int(np.argmin(np.sum(template**2, axis=1)))
     k = min(num_skeleton, v.shape[0])
     skeleton = np.asarray(farthest_point_sampling(local.astype(np.float32), k, start_index=start))
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, count = np.unique(edges, axis=0, return_counts=True)
-    boundary = np.unique(uniq[count == 1])
-    mid = 0.5 * (local[:, 2].min() + local[:, 2].max())
-    regions = {
-        "all": np.arange(v.shape[0], dtype=np.int32),
-        "boundary": boundary.astype(np.int32),
-        "top": np.flatnonzero(local[:, 2] > mid).astype(np.int32),
-        "bottom": np.flatnonzero(local[:, 2] <= mid).astype(np.int32),
-    }
+    found = automatic_regions(local, f, opening)
+    for name, rule in (regions or {}).items():
+        ids = select_region(rule, v, mesh.vertices, str(name))
+        found[str(name)] = _order_across(ids, local) if str(name).startswith(("opening", "closed_end")) else ids
     return ClothMesh(
         vertices=local,
         faces=f.astype(np.int32),
         template=template,
         skeleton=skeleton.astype(np.int32),
-        regions=regions,
+        regions=found,
         family=family,
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Rigid frames: aligned to the family's reference shape
+# --------------------------------------------------------------------------------------------
+ALIGN_CHOICES = ("reference", "principal", "none")
+# Proper rotations that flip the signs of two principal axes (the ambiguity of a PCA frame).
+_AXIS_FLIPS = tuple(np.diag(s) for s in ((1, 1, 1), (-1, -1, 1), (-1, 1, -1), (1, -1, -1)))
+
+
+def euler_matrix(rotate_deg) -> np.ndarray:
+    """``(3, 3)`` rotation by ``rotate_deg = [rx, ry, rz]`` [deg] about the fixed x, then y, then z axes."""
+    rx, ry, rz = np.radians(np.asarray(rotate_deg, np.float64))
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return z @ y @ x
+
+
+def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    d2 = ((a[:, None] - b[None]) ** 2).sum(-1)
+    return float(np.sqrt(d2.min(1)).mean() + np.sqrt(d2.min(0)).mean())
+
+
+def _normalised(points: np.ndarray) -> np.ndarray:
+    """Points of a principal frame scaled per axis to the unit box (sizes differ within a family)."""
+    lo, hi = points.min(0), points.max(0)
+    return (points - 0.5 * (lo + hi)) / np.maximum(hi - lo, 1e-9)
+
+
+def align_rigid_mesh(
+    mesh: TriangleMesh,
+    reference_points: np.ndarray | None = None,
+    align: str = "reference",
+    rotate_deg=(0.0, 0.0, 0.0),
+    seed: int = 0,
+) -> tuple[TriangleMesh, dict]:
+    """The mesh moved into the body frame of its task's rigid family.
+
+    ``align="reference"`` (with ``reference_points (M, 3)`` [m], surface samples of the family's
+    procedural shape in its body frame): both principal frames are matched, and of the four proper
+    sign flips of the principal axes the one whose per-axis normalised shape is nearest (Chamfer)
+    to the reference is kept, so a racket modelled head along -x ends head along +x like the
+    procedural one; the origin goes where the reference's origin sits in its bounding box (the
+    grip). ``"principal"``: principal axes along x, y, z (largest first), centred. ``"none"``: the
+    file's frame. ``rotate_deg`` ``[rx, ry, rz]`` [deg] is applied after the alignment (about the
+    body's x, y, z; e.g. ``[0, 0, 180]`` turns a wrongly matched racket round).
+
+    Returns ``(mesh in the body frame, info)``; ``info`` records the alignment and the Chamfer
+    distance of each candidate flip (``reference`` mode).
+    """
+    if align not in ALIGN_CHOICES:
+        raise MeshError(f"{mesh.source}: align must be one of {ALIGN_CHOICES}, got {align!r}")
+    if align == "reference" and reference_points is None:
+        align = "principal"
+    v = mesh.vertices
+    info: dict = {"align": align, "rotate_deg": [float(a) for a in rotate_deg]}
+    if align == "none":
+        rotation, origin = np.eye(3), np.zeros(3)
+    else:
+        centre, axes = principal_frame(v, mesh.faces)
+        rotation, origin = axes.T, centre
+        if align == "reference":
+            ref = np.asarray(reference_points, np.float64)
+            ref_centre, ref_axes = principal_frame(ref)
+            ref_local = (ref - ref_centre) @ ref_axes
+            samples = (sample_surface(mesh, min(len(ref), 600), seed) - centre) @ axes
+            scores = [_chamfer(_normalised(samples @ s), _normalised(ref_local)) for s in _AXIS_FLIPS]
+            best = int(np.argmin(scores))
+            # user principal frame -> flip -> reference principal frame -> reference body frame
+            rotation = ref_axes @ _AXIS_FLIPS[best] @ axes.T
+            local = (v - centre) @ axes @ _AXIS_FLIPS[best]
+            ref_lo, ref_hi = ref_local.min(0), ref_local.max(0)
+            lo, hi = local.min(0), local.max(0)
+            # the reference's origin, in normalised box coordinates of its principal frame
+            u = (-ref_centre @ ref_axes - ref_lo) / np.maximum(ref_hi - ref_lo, 1e-9)
+            origin_local = lo + u * (hi - lo)
+            origin = centre + axes @ _AXIS_FLIPS[best] @ origin_local
+            info.update(flip=best, chamfer=[round(c, 5) for c in scores])
+    rotation = euler_matrix(rotate_deg) @ rotation
+    body = (v - origin) @ rotation.T
+    return TriangleMesh(body, mesh.faces, mesh.source), info
+
+
+# --------------------------------------------------------------------------------------------
+# Mesh specs of a task config (``rigid_mesh`` / ``deformable_mesh``)
+# --------------------------------------------------------------------------------------------
+LOAD_OPTIONS = ("path", "units", "up_axis", "drop_degenerate")
+RIGID_MESH_OPTIONS = LOAD_OPTIONS + ("num_surface_points", "num_boxes", "align", "rotate_deg")
+DEFORMABLE_MESH_OPTIONS = LOAD_OPTIONS + ("target_particles", "num_skeleton", "regions")
+
+
+def normalise_mesh_spec(spec, kind: str) -> dict | None:
+    """A mesh spec as a dict (a bare path becomes ``{"path": path}``); None stays None."""
+    if spec is None:
+        return None
+    if isinstance(spec, (str, bytes)) or hasattr(spec, "__fspath__"):
+        return {"path": os.fspath(spec)}
+    if not isinstance(spec, dict):
+        raise MeshError(f"a {kind} mesh spec must be a path or a mapping with keys {_options(kind)}, got {spec!r}")
+    return dict(spec)
+
+
+def _options(kind: str) -> tuple[str, ...]:
+    return RIGID_MESH_OPTIONS if kind == "rigid" else DEFORMABLE_MESH_OPTIONS
+
+
+def _is_count(value, minimum: int) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum
+
+
+def check_mesh_spec(spec, kind: str, check_file: bool = True) -> dict | None:
+    """Check a ``rigid_mesh`` / ``deformable_mesh`` spec without reading the mesh; returns it as a
+    dict (None: no user mesh). Raises :class:`MeshError` naming the key: unknown keys, a missing
+    path (or file, with ``check_file``), units, up axis, counts, alignment, region rules."""
+    if kind not in ("rigid", "deformable"):
+        raise ValueError(f"kind must be 'rigid' or 'deformable', got {kind!r}")
+    spec = normalise_mesh_spec(spec, kind)
+    if spec is None:
+        return None
+    known = _options(kind)
+    unknown = sorted(set(spec) - set(known))
+    if unknown:
+        raise MeshError(f"unknown {kind} mesh option(s) {unknown}; known: {list(known)}")
+    if "path" not in spec or not spec["path"]:
+        raise MeshError(f"a {kind} mesh spec needs 'path'")
+    path = os.fspath(spec["path"])
+    suffix = os.path.splitext(path)[1].lower()
+    if suffix not in SUPPORTED_SUFFIXES:
+        raise MeshError(f"{path}: unsupported file type {suffix!r}; use one of {SUPPORTED_SUFFIXES}")
+    if check_file and not os.path.isfile(path):
+        raise MeshError(f"{path}: no such file")
+    if spec.get("units", "m") not in UNIT_SCALE:
+        raise MeshError(f"units must be one of {sorted(UNIT_SCALE)}, got {spec['units']!r}")
+    if spec.get("up_axis", "z") not in UP_AXES:
+        raise MeshError(f"up_axis must be one of {UP_AXES}, got {spec['up_axis']!r}")
+    if not isinstance(spec.get("drop_degenerate", False), bool):
+        raise MeshError(f"drop_degenerate must be true or false, got {spec['drop_degenerate']!r}")
+    minimum = {"num_surface_points": 20, "num_boxes": 1, "target_particles": 16, "num_skeleton": 3}
+    for key, low in minimum.items():
+        if key in spec and not _is_count(spec[key], low):
+            raise MeshError(f"{key} must be an integer >= {low}, got {spec[key]!r}")
+    if spec.get("align", "reference") not in ALIGN_CHOICES:
+        raise MeshError(f"align must be one of {ALIGN_CHOICES}, got {spec['align']!r}")
+    if "rotate_deg" in spec:
+        r = spec["rotate_deg"]
+        if not (isinstance(r, (list, tuple)) and len(r) == 3 and all(np.isfinite(np.asarray(r, float)))):
+            raise MeshError(f"rotate_deg must be 3 angles [rx, ry, rz] in degrees, got {r!r}")
+    regions = spec.get("regions") or {}
+    if not isinstance(regions, dict):
+        raise MeshError(f"regions must map region names to rules, got {regions!r}")
+    for name, rule in regions.items():
+        if isinstance(rule, (list, tuple)):
+            rule = {"ids": list(rule)}
+        if not isinstance(rule, dict) or len(rule) != 1 or next(iter(rule)) not in REGION_RULE_KEYS:
+            raise MeshError(
+                f"regions.{name}: {rule!r} is not a region rule; use a list of vertex ids, {{'ids': [...]}} or "
+                "{'box': [[x0, y0, z0], [x1, y1, z1]]}"
+            )
+    return spec

@@ -1,11 +1,16 @@
 """User meshes: good files load in every format; broken ones are rejected with clear errors."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
 
 from smdjax.meshes import MeshError, cloth_from_mesh, load_mesh, rigid_from_mesh, validate_mesh
 from smdjax.sim.base import RigidSpec
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 FORMATS = ("obj", "stl", "ply", "glb")
 
@@ -111,3 +116,122 @@ def test_cloth_from_mesh_is_resampled_flat_and_parametrised(shape):
     assert np.all(area > 0)
     if shape == "coarse_sheet":  # an open sheet has a boundary; the thin closed box has none
         assert cloth.regions["boundary"].size > 0
+
+
+# --------------------------------------------------------------------------------------------
+# User meshes in the tasks: regions found on the geometry or set by the user; rigid frames
+# registered to the family's reference shape
+# --------------------------------------------------------------------------------------------
+from mesh_fixtures import OPEN_BAG_OBJ, open_bag, racket_obj, write_obj  # noqa: E402
+
+from smdjax import meshes  # noqa: E402
+from smdjax.tasks import get_task  # noqa: E402
+from smdjax.tasks.common import require_regions, user_meshes  # noqa: E402
+
+NO_DEFORMATION = {"initial_deformation": {"kind": "none"}}
+
+
+def test_open_bag_file_is_the_fixture():
+    v, f = open_bag()
+    mesh = load_mesh(OPEN_BAG_OBJ)
+    np.testing.assert_allclose(mesh.vertices, v, atol=1e-6)
+    np.testing.assert_array_equal(mesh.faces, f)
+
+
+def test_open_bag_regions_are_found_on_the_geometry():
+    v, f = open_bag(length=0.8, width=0.36, height=0.05)
+    v = v @ meshes.euler_matrix([0.0, 0.0, 120.0]).T + np.array([0.3, -0.2, 0.0])  # modelled turned, off centre
+    cloth = cloth_from_mesh(validate_mesh(v, f), target_particles=400)
+    x = cloth.vertices
+    r = cloth.regions
+    # laid out like the procedural bag: closed end at x = 0, the opening (last ring) at +x, centred in y
+    np.testing.assert_allclose([x[:, 0].min(), x[:, 0].max()], [0.0, 0.8], atol=1e-6)
+    np.testing.assert_allclose(x[r["opening"], 0], 0.8, atol=1e-6)
+    assert len(r["opening"]) == 24 and np.all(x[r["closed_end"], 0] < 0.02)
+    np.testing.assert_allclose(x[:, 1].min(), -x[:, 1].max(), atol=1e-6)
+    # layers split at mid thickness; the opening's edges ordered across the bag (-y to +y)
+    assert np.all(x[r["top"], 2] > 0.025) and np.all(x[r["bottom"], 2] <= 0.025)
+    assert len(r["opening_top"]) + len(r["opening_bottom"]) == 24
+    for name in ("opening_top", "opening_bottom"):
+        assert np.all(np.diff(x[r[name], 1]) > 0)
+    np.testing.assert_array_equal(r["front"], r["top"])
+
+
+def test_a_flat_sheet_and_a_closed_mesh_have_no_opening():
+    sheet = validate_mesh(
+        np.array([[0, 0, 0], [0.4, 0, 0], [0.4, 0.3, 0], [0, 0.3, 0.0]]), np.array([[0, 1, 2], [0, 2, 3]])
+    )
+    box = trimesh.creation.box((0.3, 0.2, 0.05))
+    for mesh in (sheet, validate_mesh(box.vertices, box.faces)):
+        cloth = cloth_from_mesh(mesh, target_particles=100)
+        assert "opening_top" not in cloth.regions and "closed_end" not in cloth.regions
+
+
+def test_user_regions_by_vertex_ids_and_by_box():
+    v, f = open_bag()
+    top_ring = np.arange(16 * 24, 17 * 24)[1:12]  # the opening ring's upper half (sin > 0)
+    regions = {"opening_top": top_ring.tolist(), "lift_patch": {"box": [[0.3, -0.05, 0.0], [0.5, 0.05, 0.1]]}}
+    cloth = cloth_from_mesh(validate_mesh(v, f), target_particles=400, regions=regions)  # no resampling at 409
+    assert cloth.num_vertices == len(v)
+    np.testing.assert_array_equal(np.sort(cloth.regions["opening_top"]), top_ring)
+    assert np.all(np.diff(cloth.vertices[cloth.regions["opening_top"], 1]) > 0)
+    patch = v[cloth.regions["lift_patch"]]
+    assert len(patch) > 0 and np.all((patch[:, 0] >= 0.3) & (patch[:, 0] <= 0.5) & (np.abs(patch[:, 1]) <= 0.05))
+    with pytest.raises(MeshError, match="regions.x: vertex ids must be integers in"):
+        cloth_from_mesh(validate_mesh(v, f), regions={"x": [10_000]})
+    with pytest.raises(MeshError, match="no particle of the cloth lies inside"):
+        cloth_from_mesh(validate_mesh(v, f), regions={"x": {"box": [[5, 5, 5], [6, 6, 6]]}})
+
+
+def test_racket_task_builds_with_a_user_bag_without_regions():
+    task = get_task("racket")
+    instance = task.build({"deformable_mesh": str(OPEN_BAG_OBJ), **NO_DEFORMATION}, 0)
+    assert instance.params["bag_length"] == pytest.approx(0.8) and instance.params["bag_width"] == pytest.approx(0.36)
+    assert instance.scene.cloth.num_particles == 409
+    grasp = instance.scene.grasp_indices
+    assert set(grasp.tolist()) <= set(instance.regions["opening_top"].tolist()) and len(grasp) == 3
+    frame = task.deformable_frame(instance.scene.cloth.vertices, instance)
+    # the closed end at the bag's origin
+    np.testing.assert_allclose(frame[:2], instance.extras["bag_pose"][:2], atol=0.01)
+
+
+def test_missing_regions_say_how_to_set_them():
+    box = trimesh.creation.box((0.3, 0.2, 0.05))
+    cloth = cloth_from_mesh(validate_mesh(box.vertices, box.faces), target_particles=100)
+    with pytest.raises(
+        ValueError, match=r"racket: .*no region\(s\) \['opening_top', 'closed_end'\].*regions.opening_top="
+    ):
+        require_regions("racket", cloth, ["opening_top", "closed_end", "top"])
+
+
+def test_a_racket_modelled_head_along_minus_x_is_turned_like_the_reference(tmp_path):
+    plus = racket_obj(tmp_path / "plus.obj")
+    minus = racket_obj(tmp_path / "minus.obj", head_along_minus_x=True)
+    task = get_task("racket")
+    reference = task.build(NO_DEFORMATION, 0).scene.rigid.surface_points
+    a, info_a = meshes.align_rigid_mesh(load_mesh(plus), reference)
+    b, info_b = meshes.align_rigid_mesh(load_mesh(minus), reference)
+    np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-6)
+    assert info_a["flip"] != info_b["flip"]
+    # head along +x, origin at the grip: the ends match the procedural racket's within 2 cm
+    np.testing.assert_allclose([a.vertices[:, 0].min(), a.vertices[:, 0].max()],
+                               [reference[:, 0].min(), reference[:, 0].max()], atol=0.02)  # fmt: skip
+    # a whole task instance is the same from either file
+    built = [task.build({"rigid_mesh": str(p), **NO_DEFORMATION}, 0) for p in (plus, minus)]
+    np.testing.assert_allclose(built[0].scene.rigid.surface_points, built[1].scene.rigid.surface_points, atol=1e-6)
+    np.testing.assert_allclose(built[0].rigid_initial_pose, built[1].rigid_initial_pose, atol=1e-6)
+    # the documented overrides: a half turn about z; the file's own frame
+    turned, _ = meshes.align_rigid_mesh(load_mesh(plus), reference, rotate_deg=[0, 0, 180])
+    np.testing.assert_allclose(turned.vertices[:, :2], -a.vertices[:, :2], atol=1e-6)
+    raw, _ = meshes.align_rigid_mesh(load_mesh(minus), reference, align="none")
+    np.testing.assert_allclose(raw.vertices, load_mesh(minus).vertices)
+
+
+def test_user_mesh_specs_reject_unknown_keys(tmp_path):
+    path = write_obj(tmp_path / "bag.obj", *open_bag())
+    with pytest.raises(MeshError, match=r"unknown deformable mesh option\(s\) \['unit'\]"):
+        user_meshes({"deformable_mesh": {"path": str(path), "unit": "cm"}}, 0)
+    with pytest.raises(MeshError, match=r"unknown rigid mesh option\(s\) \['regions'\]"):
+        user_meshes({"rigid_mesh": {"path": str(path), "regions": {}}}, 0)
+    _, cloth = user_meshes({"deformable_mesh": {"path": str(path), "units": "m", "target_particles": 200}}, 0)
+    assert 160 <= cloth.num_vertices <= 250 and "opening_top" in cloth.regions

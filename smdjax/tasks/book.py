@@ -93,9 +93,10 @@ class BookTask:
         phys = cfg["physics"]
         bp = backpack_scene.sample_backpack_params(rng, cfg["backpack_ranges"])
         kp = book_scene.sample_book_params(rng, cfg["book_ranges"])
-        user_rigid, user_cloth = common.user_meshes(cfg, seed)
+        reference = book_scene.make_book(kp, seed=seed)
+        user_rigid, user_cloth = common.user_meshes(cfg, seed, reference)
         mesh = user_cloth or backpack_scene.make_backpack(bp, spacing=cfg["cell_size"])
-        rigid = user_rigid or book_scene.make_book(kp, seed=seed)
+        rigid = user_rigid or reference
         rigid_regions = (
             common.generic_rigid_regions(rigid.surface_points)
             if user_rigid

@@ -259,40 +259,47 @@ def generic_rigid_regions(surface_points: np.ndarray, count: int = GENERIC_GRASP
 
 
 def require_regions(task: str, mesh: ClothMesh, names) -> None:
-    """Raise a clear error if a (user) deformable lacks regions the task's demonstration needs."""
-    missing = [n for n in names if n not in mesh.regions]
+    """Raise a clear error if a (user) deformable lacks regions the task's demonstration needs,
+    saying which were found and how to set the missing ones."""
+    missing = [n for n in names if n not in mesh.regions or len(mesh.regions[n]) == 0]
     if missing:
+        found = sorted(n for n, ids in mesh.regions.items() if len(ids))
         raise ValueError(
-            f"{task}: the deformable mesh has no region(s) {missing} (it has {sorted(mesh.regions)}); the "
-            f"scripted demonstration needs them: use the procedural {task} deformable or add these regions"
+            f"{task}: the deformable mesh has no region(s) {missing} (found: {found}). On an open mesh "
+            "the regions opening, opening_top, opening_bottom, closed_end, top, bottom, front and back are "
+            "found automatically (the longest boundary loop is the opening); set the others in the task "
+            f"config: task_config.deformable_mesh.regions.{missing[0]}=[vertex ids of the file] or "
+            f"{{box: [[x0, y0, z0], [x1, y1, z1]]}} in metres (docs/tasks.md, 'User meshes')"
         )
 
 
-def user_meshes(cfg: dict, seed: int):
+def user_meshes(cfg: dict, seed: int, reference_rigid=None):
     """User mesh hooks: ``(rigid RigidSpec | None, cloth ClothMesh | None)`` from ``cfg``.
 
-    ``cfg["rigid_mesh"]`` / ``cfg["deformable_mesh"]``: ``None`` or a path, or a dict
-    ``{"path", "units", "up_axis", ...}`` (see :mod:`smdjax.meshes`).
+    ``cfg["rigid_mesh"]`` / ``cfg["deformable_mesh"]``: ``None``, a path, or a dict with the keys of
+    :data:`smdjax.meshes.RIGID_MESH_OPTIONS` / :data:`~smdjax.meshes.DEFORMABLE_MESH_OPTIONS`
+    (unknown keys are rejected by name). ``reference_rigid``: the task's procedural rigid body of
+    this instance (a :class:`~smdjax.sim.base.RigidSpec`); a user rigid mesh is registered to its
+    surface points (``align``, default ``"reference"``; see :func:`smdjax.meshes.align_rigid_mesh`).
     """
     from .. import meshes
 
-    def spec(entry):
-        if entry is None:
-            return None
-        if isinstance(entry, (str, bytes)) or hasattr(entry, "__fspath__"):
-            entry = {"path": entry}
-        entry = dict(entry)
-        path = entry.pop("path")
-        units, up = entry.pop("units", "m"), entry.pop("up_axis", "z")
-        return meshes.load_mesh(
-            path, units=units, up_axis=up, drop_degenerate=entry.pop("drop_degenerate", False)
-        ), entry
+    def load(entry, kind):
+        spec = meshes.check_mesh_spec(entry, kind)
+        if spec is None:
+            return None, {}
+        options = {k: spec.pop(k) for k in meshes.LOAD_OPTIONS[1:] if k in spec}
+        return meshes.load_mesh(spec.pop("path"), **options), spec
 
     rigid = cloth = None
-    r = spec(cfg.get("rigid_mesh"))
-    if r is not None:
-        rigid = meshes.rigid_from_mesh(r[0], seed=seed, **r[1])
-    d = spec(cfg.get("deformable_mesh"))
-    if d is not None:
-        cloth = meshes.cloth_from_mesh(d[0], **d[1])
+    mesh, options = load(cfg.get("rigid_mesh"), "rigid")
+    if mesh is not None:
+        reference = None if reference_rigid is None else np.asarray(reference_rigid.surface_points)
+        mesh, _ = meshes.align_rigid_mesh(
+            mesh, reference, options.pop("align", "reference"), options.pop("rotate_deg", (0.0, 0.0, 0.0)), seed
+        )
+        rigid = meshes.rigid_from_mesh(mesh, recenter=False, seed=seed, **options)
+    mesh, options = load(cfg.get("deformable_mesh"), "deformable")
+    if mesh is not None:
+        cloth = meshes.cloth_from_mesh(mesh, **options)
     return rigid, cloth

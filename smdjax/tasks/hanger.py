@@ -92,9 +92,10 @@ class HangerTask:
         phys = cfg["physics"]
         sp = shirt_scene.sample_shirt_params(rng, cfg["shirt_ranges"])
         hp = hanger_scene.sample_hanger_params(rng, cfg["hanger_ranges"])
-        user_rigid, user_cloth = common.user_meshes(cfg, seed)
+        reference = hanger_scene.make_hanger(hp, seed=seed)
+        user_rigid, user_cloth = common.user_meshes(cfg, seed, reference)
         mesh = user_cloth or shirt_scene.make_shirt(sp, spacing=cfg["cell_size"])
-        rigid = user_rigid or hanger_scene.make_hanger(hp, seed=seed)
+        rigid = user_rigid or reference
         rigid_regions = (
             common.generic_rigid_regions(rigid.surface_points)
             if user_rigid

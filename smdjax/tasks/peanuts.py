@@ -126,11 +126,12 @@ class PeanutsTask:
         size = common.sample_ranges(rng, cfg["bag_ranges"], ["length", "width"])
         sp = scoop_scene.sample_scoop_params(rng, cfg["scoop_ranges"])
         count = int(rng.integers(cfg["peanut_count"][0], cfg["peanut_count"][1] + 1))
-        user_rigid, user_cloth = common.user_meshes(cfg, seed)
+        reference = scoop_scene.make_scoop(sp, seed=seed)
+        user_rigid, user_cloth = common.user_meshes(cfg, seed, reference)
         cells_x = max(4, int(round(size["length"] / cfg["cell_size"])))
         cells_y = max(4, int(round(size["width"] / cfg["cell_size"])))
         mesh = user_cloth or make_pocket(size["length"], size["width"], cells_x, cells_y, skeleton_shape=(5, 4))
-        rigid = user_rigid or scoop_scene.make_scoop(sp, seed=seed)
+        rigid = user_rigid or reference
         rigid_regions = (
             common.generic_rigid_regions(rigid.surface_points)
             if user_rigid

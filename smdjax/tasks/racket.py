@@ -78,19 +78,22 @@ class RacketTask:
         rng = np.random.default_rng(seed)
         phys = cfg["physics"]
         params = sample_racket(cfg["subtype"], rng, tuple(cfg["scale_range"]))
-        user_rigid, user_cloth = common.user_meshes(cfg, seed)
+        reference = make_racket(params, seed=seed)
+        user_rigid, user_cloth = common.user_meshes(cfg, seed, reference)
         if user_rigid is not None:
-            # user object: body frame with +x the insertion direction, origin at the grip
+            # user object, registered to the procedural racket: +x the head, origin at the grip
             rigid = user_rigid
             surface = rigid.surface_points
             rigid_length, rigid_width = float(np.ptp(surface[:, 0])), float(np.ptp(surface[:, 1]))
             tip = float(surface[:, 0].max())
         else:
-            rigid = make_racket(params, seed=seed)
+            rigid = reference
             rigid_length, rigid_width = params.total_length, params.head_width
             tip = float(racket_axis_points(params)[1][0])
         length = rigid_length + cfg["bag_margin_length"]
         width = rigid_width + cfg["bag_margin_width"]
+        if user_cloth is not None:  # laid out with the closed end at x = 0, the opening towards +x
+            length, width = float(np.ptp(user_cloth.vertices[:, 0])), float(np.ptp(user_cloth.vertices[:, 1]))
         cells_x = max(4, int(round(length / cfg["cell_size"])))
         cells_y = max(4, int(round(width / cfg["cell_size"])))
         mesh = user_cloth or make_pocket(
