@@ -22,6 +22,8 @@ observation:
   seed: 0          # sensor noise / subsampling
   cameras: {}      # overrides of smdjax.observe.DEFAULT_CAMERA_CONFIG (intrinsics, views, depth_noise_std)
   tracker: {}      # overrides of smdjax.tracking.TrackerConfig (iterations, w_edge, ...)
+dense:
+  checkpoint: null   # folder of a dense-model checkpoint (smdjax.dense.save_model); null: the committed one
 sparse:
   num_rigid_keypoints: 40
   tau: 0.05
