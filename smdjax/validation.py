@@ -265,7 +265,24 @@ def _final_rate_below_start(config):
     return None
 
 
-CROSS_RULES: tuple[Callable, ...] = (_chunk_within_horizon, _tracker_points, _final_rate_below_start)
+def _vlm_endpoint_configured(config):
+    if config.planner != "vlm":
+        return None
+    from .planning import VLMConfigError, resolve_vlm_config
+
+    try:
+        resolve_vlm_config({})
+    except VLMConfigError as err:
+        return "planner", config.planner, f"used with a configured endpoint ({err})"
+    return None
+
+
+CROSS_RULES: tuple[Callable, ...] = (
+    _chunk_within_horizon,
+    _tracker_points,
+    _final_rate_below_start,
+    _vlm_endpoint_configured,
+)
 """Rules between options: ``rule(config) -> (option, value, allowed) | None``."""
 
 

@@ -333,3 +333,106 @@ def test_make_planner_talks_to_the_configured_endpoint(server):
     result = planner.plan("insert the racket", keypoints(), images=[TINY_PNG])
     assert result.planner_name == f"vlm:{MODEL}" and len(server.requests) == 1
     assert "Authorization" not in server.requests[0]["headers"]  # no key configured
+
+
+# --------------------------------------------------------------------------------------------
+# Deadlines: whole replies, not reads
+# --------------------------------------------------------------------------------------------
+class RawServer:
+    """A loopback TCP server that answers each connection with ``serve(connection)``."""
+
+    def __init__(self, serve):
+        self.sock = socket.socket()
+        self.sock.bind((LOOPBACK, 0))
+        self.sock.listen(8)
+        self.stop = threading.Event()
+        self.connections = 0
+
+        def loop():
+            while not self.stop.is_set():
+                try:
+                    conn, _ = self.sock.accept()
+                except OSError:
+                    return
+                self.connections += 1
+                threading.Thread(target=self._serve, args=(serve, conn), daemon=True).start()
+
+        threading.Thread(target=loop, daemon=True).start()
+
+    def _serve(self, serve, conn):
+        with conn:
+            try:
+                conn.recv(65536)
+                serve(conn, self.stop)
+            except OSError:
+                pass  # the client gave up and closed
+
+    @property
+    def base_url(self) -> str:
+        return f"http://{LOOPBACK}:{self.sock.getsockname()[1]}/v1"
+
+    def close(self):
+        self.stop.set()
+        self.sock.close()
+
+
+def trickle(every_s: float, whole_reply: bool = False):
+    """Send one byte every ``every_s`` seconds: a whole chat reply, or an endless body."""
+    if whole_reply:
+        body = json.dumps(completion("slow but complete")).encode()
+        data = f"HTTP/1.1 200 OK\r\nContent-Length: {len(body)}\r\n\r\n".encode() + body
+    else:
+        data = b"HTTP/1.1 200 OK\r\nContent-Length: 100000\r\n\r\n" + b" " * 100000
+
+    def serve(conn, stop):
+        for byte in data:
+            if stop.wait(every_s):
+                return
+            conn.sendall(bytes([byte]))
+
+    return serve
+
+
+def silent(conn, stop):
+    stop.wait(30.0)
+
+
+def test_a_server_that_trickles_bytes_cannot_hold_the_client_past_its_deadline():
+    server = RawServer(trickle(0.05))  # one byte every 50 ms: every single read is quick
+    try:
+        config = {"base_url": server.base_url, "model": MODEL, "timeout_s": 0.6, "max_retries": 0}
+        start = time.monotonic()
+        with pytest.raises(VLMTimeoutError, match="did not answer within 0.6 s"):
+            ChatClient(resolve_vlm_config(config, environ={})).complete(MESSAGES)
+        assert 0.55 < time.monotonic() - start < 0.6 + TIMEOUT_SLACK_S
+    finally:
+        server.close()
+
+
+def test_a_slow_reply_that_ends_in_time_is_read_whole():
+    server = RawServer(trickle(0.0005, whole_reply=True))  # the whole reply, slowly
+    try:
+        config = {"base_url": server.base_url, "model": MODEL, "timeout_s": 20.0, "max_retries": 0}
+        assert ChatClient(resolve_vlm_config(config, environ={})).complete(MESSAGES) == "slow but complete"
+    finally:
+        server.close()
+
+
+def test_a_silent_server_costs_one_deadline_not_one_per_retry():
+    server = RawServer(silent)
+    try:
+        config = {
+            "base_url": server.base_url,
+            "model": MODEL,
+            "timeout_s": 0.5,
+            "deadline_s": 0.8,
+            "max_retries": 2,
+            "backoff_s": FAST_BACKOFF_S,
+        }
+        start = time.monotonic()
+        with pytest.raises(VLMTimeoutError, match=r"gave up after 2 attempts within the 0.8 s deadline"):
+            ChatClient(resolve_vlm_config(config, environ={})).complete(MESSAGES)
+        assert 0.75 < time.monotonic() - start < 0.8 + TIMEOUT_SLACK_S
+        assert server.connections == 2  # 0.5 s, then the 0.3 s left; no third attempt
+    finally:
+        server.close()

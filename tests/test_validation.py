@@ -76,6 +76,16 @@ def test_default_config_of_every_task_passes(task):
     validation.validate_episode_config(config, check_files=False)
 
 
+def test_planner_vlm_without_an_endpoint_fails_before_the_episode(monkeypatch):
+    for name in ("SMDJAX_VLM_BASE_URL", "SMDJAX_VLM_MODEL"):
+        monkeypatch.delenv(name, raising=False)
+    with pytest.raises(ConfigError, match=r"planner='vlm' is not allowed: .*SMDJAX_VLM_BASE_URL"):
+        runner.validated_episode_config(run_config("planner=vlm"))
+    monkeypatch.setenv("SMDJAX_VLM_BASE_URL", "http://127.0.0.1:9/v1")
+    monkeypatch.setenv("SMDJAX_VLM_MODEL", "m")
+    assert runner.validated_episode_config(run_config("planner=vlm")).planner == "vlm"
+
+
 def test_mesh_spec_keys_units_and_files_are_checked(tmp_path):
     obj = tmp_path / "bag.obj"
     obj.write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n")

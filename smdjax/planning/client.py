@@ -10,9 +10,12 @@ base_url       ``SMDJAX_VLM_BASE_URL``   e.g. ``https://api.openai.com/v1`` (``/
 model          ``SMDJAX_VLM_MODEL``      model name sent in the request, e.g. ``gpt-4o``
 api_key        ``SMDJAX_VLM_API_KEY``    sent as ``Authorization: Bearer <key>`` (optional for
                                          local servers)
-timeout_s      -                         per-request socket timeout [s] (default 60)
+timeout_s      -                         deadline of one attempt [s]: connecting, sending and the
+                                         WHOLE reply (not per read; default 60)
+deadline_s     -                         deadline of one request with all its retries and backoff
+                                         [s] (default 120)
 max_retries    -                         extra attempts on timeouts, connection errors, HTTP 429
-                                         and 5xx (default 2)
+                                         and 5xx, while the deadline allows (default 2)
 backoff_s      -                         first retry delay [s], doubled each retry (default 1)
 temperature    -                         sampling temperature (default 0)
 max_tokens     -                         reply length limit (default 2048)
@@ -31,10 +34,13 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import http.client
 import ipaddress
 import json
 import os
 import socket
+import ssl
+import threading
 import time
 import urllib.error
 import urllib.parse
@@ -52,6 +58,8 @@ ENV_MODEL = "SMDJAX_VLM_MODEL"
 ENV_API_KEY = "SMDJAX_VLM_API_KEY"
 
 DEFAULT_TIMEOUT_S = 60.0
+DEFAULT_DEADLINE_S = 120.0
+_READ_CHUNK_BYTES = 65536
 DEFAULT_MAX_RETRIES = 2
 DEFAULT_BACKOFF_S = 1.0
 DEFAULT_TEMPERATURE = 0.0
@@ -63,6 +71,7 @@ _CONFIG_KEYS = {
     "model",
     "api_key",
     "timeout_s",
+    "deadline_s",
     "max_retries",
     "backoff_s",
     "temperature",
@@ -84,7 +93,8 @@ class VLMConfigError(VLMError):
 
 
 class VLMTimeoutError(VLMError):
-    """The endpoint did not answer within ``timeout_s`` (after all retries)."""
+    """The endpoint did not send its whole reply within ``timeout_s`` (or the request's retries
+    ran past ``deadline_s``)."""
 
 
 class VLMConnectionError(VLMError):
@@ -112,6 +122,7 @@ class VLMConfig:
     model: str
     api_key: str | None = dataclasses.field(default=None, repr=False)
     timeout_s: float = DEFAULT_TIMEOUT_S
+    deadline_s: float = DEFAULT_DEADLINE_S
     max_retries: int = DEFAULT_MAX_RETRIES
     backoff_s: float = DEFAULT_BACKOFF_S
     temperature: float = DEFAULT_TEMPERATURE
@@ -155,6 +166,7 @@ def resolve_vlm_config(config: Mapping | None = None, environ: Mapping[str, str]
             model=str(model),
             api_key=api_key,
             timeout_s=float(config.get("timeout_s", DEFAULT_TIMEOUT_S)),
+            deadline_s=float(config.get("deadline_s", DEFAULT_DEADLINE_S)),
             max_retries=int(config.get("max_retries", DEFAULT_MAX_RETRIES)),
             backoff_s=float(config.get("backoff_s", DEFAULT_BACKOFF_S)),
             temperature=float(config.get("temperature", DEFAULT_TEMPERATURE)),
@@ -162,8 +174,8 @@ def resolve_vlm_config(config: Mapping | None = None, environ: Mapping[str, str]
         )
     except (TypeError, ValueError) as error:
         raise VLMConfigError(f"bad VLM config value: {error}") from None
-    if settings.timeout_s <= 0 or settings.max_retries < 0 or settings.backoff_s < 0:
-        raise VLMConfigError("VLM config needs timeout_s > 0, max_retries >= 0 and backoff_s >= 0")
+    if settings.timeout_s <= 0 or settings.deadline_s <= 0 or settings.max_retries < 0 or settings.backoff_s < 0:
+        raise VLMConfigError("VLM config needs timeout_s > 0, deadline_s > 0, max_retries >= 0 and backoff_s >= 0")
     return settings
 
 
@@ -216,27 +228,113 @@ def _is_loopback(url: str) -> bool:
 # --------------------------------------------------------------------------------------------
 # Client
 # --------------------------------------------------------------------------------------------
+def _proxy_for(url: str) -> str | None:
+    """The environment's proxy for ``url`` (``https_proxy`` / ``http_proxy``, honouring
+    ``no_proxy``); loopback endpoints (local servers, tests) never go through a proxy."""
+    parts = urllib.parse.urlsplit(url)
+    if _is_loopback(url) or urllib.request.proxy_bypass(parts.hostname or ""):
+        return None
+    return urllib.request.getproxies().get(parts.scheme)
+
+
+def _open_connection(url: str, timeout_s: float) -> tuple[http.client.HTTPConnection, str]:
+    """An unconnected HTTP(S) connection for ``url`` (through the environment's proxy, if any)
+    and the request target to send."""
+    parts = urllib.parse.urlsplit(url)
+    secure = parts.scheme == "https"
+    target = parts.path + (f"?{parts.query}" if parts.query else "")
+    port = parts.port or (443 if secure else 80)
+    proxy = _proxy_for(url)
+    if proxy is None:
+        if secure:
+            return http.client.HTTPSConnection(
+                parts.hostname, port, timeout=timeout_s, context=ssl.create_default_context()
+            ), target
+        return http.client.HTTPConnection(parts.hostname, port, timeout=timeout_s), target
+    p = urllib.parse.urlsplit(proxy if "://" in proxy else f"http://{proxy}")
+    if secure:  # a CONNECT tunnel through the proxy, TLS with the endpoint
+        conn = http.client.HTTPSConnection(
+            p.hostname, p.port or 80, timeout=timeout_s, context=ssl.create_default_context()
+        )
+        conn.set_tunnel(parts.hostname, port)
+        return conn, target
+    return http.client.HTTPConnection(p.hostname, p.port or 80, timeout=timeout_s), url
+
+
+class _Watchdog:
+    """Shuts a connection's socket down at a deadline, which ends any blocked connect, send or
+    read at once (a server that trickles bytes cannot hold the client past the deadline)."""
+
+    def __init__(self, conn: http.client.HTTPConnection, seconds: float):
+        self.conn, self.fired = conn, False
+        self.timer = threading.Timer(max(seconds, 0.0), self._fire)
+        self.timer.daemon = True
+
+    def _fire(self) -> None:
+        self.fired = True
+        sock = self.conn.sock
+        if sock is not None:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+
+    def __enter__(self):
+        self.timer.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.timer.cancel()
+        self.conn.close()
+
+
+class _HTTPStatusError(Exception):
+    def __init__(self, status: int, reason: str, body: str):
+        super().__init__(status, reason, body)
+        self.status, self.reason, self.body = status, reason, body
+
+
 @dataclasses.dataclass(frozen=True)
 class ChatClient:
-    """Minimal chat-completions client with a timeout and bounded retries with exponential backoff."""
+    """Minimal chat-completions client: a deadline per attempt and per request (not per read),
+    bounded retries with exponential backoff."""
 
     config: VLMConfig
 
-    def _post_once(self, body: bytes) -> bytes:
+    def _post_once(self, body: bytes, seconds: float) -> bytes:
+        """POST ``body``; the whole exchange must end within ``seconds`` (else ``TimeoutError``)."""
         headers = {"Content-Type": "application/json", "Accept": "application/json"}
         if self.config.api_key:
             headers["Authorization"] = f"Bearer {self.config.api_key}"
-        request = urllib.request.Request(self.config.completions_url, data=body, headers=headers, method="POST")
-        # Loopback endpoints (local servers, tests) never go through an environment proxy.
-        handlers = [urllib.request.ProxyHandler({})] if _is_loopback(self.config.completions_url) else []
-        opener = urllib.request.build_opener(*handlers)
-        with opener.open(request, timeout=self.config.timeout_s) as response:
-            return response.read()
+        conn, target = _open_connection(self.config.completions_url, seconds)
+        deadline = time.monotonic() + seconds
+        with _Watchdog(conn, seconds) as watchdog:
+            try:
+                conn.request("POST", target, body=body, headers=headers)
+                response = conn.getresponse()
+                chunks = []
+                while chunk := response.read(_READ_CHUNK_BYTES):
+                    chunks.append(chunk)
+                    if time.monotonic() > deadline:
+                        raise TimeoutError
+            except (OSError, http.client.HTTPException):
+                if watchdog.fired or time.monotonic() >= deadline:
+                    raise TimeoutError from None
+                raise
+            if watchdog.fired:
+                raise TimeoutError
+        raw = b"".join(chunks)
+        if response.status >= 400:
+            text = raw.decode("utf-8", "replace")[:_MAX_BODY_CHARS_IN_ERROR]
+            raise _HTTPStatusError(response.status, response.reason, text)
+        return raw
 
     def complete(self, messages: Sequence[dict]) -> str:
         """Send ``messages``; return the reply text.
 
-        Retries (``max_retries`` times, delay ``backoff_s * 2**k``) on timeouts, connection errors,
+        Each attempt must end within ``timeout_s`` (its whole reply, however slowly the bytes
+        come), the request with its retries within ``deadline_s``. Retries (``max_retries`` times,
+        delay ``backoff_s * 2**k``, while the deadline allows) on timeouts, connection errors,
         HTTP 408/429/5xx; other HTTP errors fail at once.
 
         Raises:
@@ -252,31 +350,36 @@ class ChatClient:
         ).encode("utf-8")
         url = self.config.completions_url
         attempts = self.config.max_retries + 1
+        request_deadline = time.monotonic() + self.config.deadline_s
         last_error: VLMError | None = None
+        made = 0
         for attempt in range(attempts):
             if attempt:
-                time.sleep(self.config.backoff_s * 2 ** (attempt - 1))
+                delay = self.config.backoff_s * 2 ** (attempt - 1)
+                if time.monotonic() + delay >= request_deadline:
+                    break
+                time.sleep(delay)
+            seconds = min(self.config.timeout_s, request_deadline - time.monotonic())
+            if seconds <= 0:
+                break
+            made += 1
             try:
-                raw = self._post_once(body)
-            except urllib.error.HTTPError as error:
-                text = error.read().decode("utf-8", "replace")[:_MAX_BODY_CHARS_IN_ERROR]
+                raw = self._post_once(body, seconds)
+            except _HTTPStatusError as error:
                 last_error = VLMHTTPError(
-                    f"VLM endpoint {url} answered HTTP {error.code} {error.reason}: {text}", error.code, text
+                    f"VLM endpoint {url} answered HTTP {error.status} {error.reason}: {error.body}",
+                    error.status,
+                    error.body,
                 )
-                if error.code not in RETRYABLE_STATUS:
+                if error.status not in RETRYABLE_STATUS:
                     raise last_error from None
                 continue
             except TimeoutError:
-                last_error = VLMTimeoutError(f"VLM endpoint {url} did not answer within {self.config.timeout_s} s")
+                last_error = VLMTimeoutError(f"VLM endpoint {url} did not answer within {seconds:.3g} s")
                 continue
-            except urllib.error.URLError as error:
-                if isinstance(error.reason, (TimeoutError, socket.timeout)):
-                    last_error = VLMTimeoutError(f"VLM endpoint {url} did not answer within {self.config.timeout_s} s")
-                else:
-                    last_error = VLMConnectionError(f"cannot reach VLM endpoint {url}: {error.reason}")
-                continue
-            except (ConnectionError, OSError) as error:
-                last_error = VLMConnectionError(f"connection to VLM endpoint {url} failed: {error}")
+            except (OSError, http.client.HTTPException) as error:
+                reason = getattr(error, "strerror", None) or error
+                last_error = VLMConnectionError(f"cannot reach VLM endpoint {url}: {reason}")
                 continue
             try:
                 payload = json.loads(raw.decode("utf-8"))
@@ -285,7 +388,8 @@ class ChatClient:
                     f"VLM endpoint {url} returned a body that is not JSON: {raw[:_MAX_BODY_CHARS_IN_ERROR]!r}"
                 ) from None
             return _reply_text(payload)
-        gave_up = f"{last_error} (gave up after {attempts} attempt{'s' if attempts > 1 else ''})"
+        gave_up = f"{last_error} (gave up after {made} attempt{'s' if made > 1 else ''}"
+        gave_up += f" within the {self.config.deadline_s:g} s deadline)" if made < attempts else ")"
         if isinstance(last_error, VLMHTTPError):
             raise VLMHTTPError(gave_up, last_error.status, last_error.body)
         raise type(last_error)(gave_up)
