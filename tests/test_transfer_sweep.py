@@ -8,19 +8,22 @@ import numpy as np
 import pytest
 
 import smdjax.pipeline as pipeline
+from smdjax.errors import EpisodeError
 from smdjax.optim import OptimConfig
 from smdjax.pipeline import EpisodeConfig
 from smdjax.tasks import transfer_sweep
 
 
 class _Fake:
-    def __init__(self, fail_seeds=(), crash_seeds=()):
-        self.calls, self.fail, self.crash = [], set(fail_seeds), set(crash_seeds)
+    def __init__(self, fail_seeds=(), crash_seeds=(), sparse_seeds=()):
+        self.calls, self.fail, self.crash, self.sparse = [], set(fail_seeds), set(crash_seeds), set(sparse_seeds)
 
     def __call__(self, config, progress=None):
         self.calls.append((config.seed, config.demo_seed))
         if config.seed in self.crash:
             raise RuntimeError("simulated blow-up")
+        if config.seed in self.sparse:
+            raise EpisodeError("sparse", "only 2 mutual pairs under tau")
         ok = config.seed not in self.fail
         summary = {"seed": config.seed, "success": ok, "success_reason": "ok" if ok else "outside"}
         summary.update(final_c_pos_m=0.01 * config.seed, final_c_ori_deg=1.0, wall_time_s=0.1)
@@ -49,6 +52,23 @@ def test_sweep_writes_each_instance_and_resumes(tmp_path, monkeypatch):
     # stored instances of another config are not mixed in
     with pytest.raises(ValueError, match="another config"):
         transfer_sweep(dataclasses.replace(config, horizon_frames=7), range(1, 2), tmp_path)
+
+
+def test_an_unreadable_instance_is_reported_by_path_and_run_again(tmp_path, monkeypatch):
+    fake = _Fake(sparse_seeds={2})
+    monkeypatch.setattr(pipeline, "run_episode", fake)
+    config = EpisodeConfig(task="racket", demo_seed=0)
+    transfer_sweep(config, [1, 2], tmp_path)
+    assert json.loads((tmp_path / "instance-2.json").read_text())["failure_module"] == "sparse"
+    broken = tmp_path / "instance-1.json"
+    broken.write_text(broken.read_text()[:40])  # truncated, as by a run killed mid-write
+    with pytest.warns(UserWarning, match=rf"{broken}: is not valid JSON.*running this instance again"):
+        result = transfer_sweep(config, [1, 2], tmp_path)
+    assert fake.calls == [(1, 0), (2, 0), (1, 0)]  # seed 1 again, seed 2 resumed
+    assert result["rerun_unreadable"] == [str(broken)] and result["successes"] == 1
+    assert result["failure_modules"] == {"sparse": 1}
+    assert json.loads(broken.read_text())["success"] is True  # rewritten whole
+    assert not list(tmp_path.glob(".*.tmp"))
 
 
 @pytest.mark.slow

@@ -98,31 +98,36 @@ def transfer_sweep(config, seeds, out_dir=None, progress=None) -> dict:
     Args:
       config: a :class:`smdjax.pipeline.EpisodeConfig`; its ``seed`` is replaced by each of ``seeds``.
       seeds: the execution instances (task seeds), e.g. ``range(1, 11)``.
-      out_dir: if given, ``instance-<seed>.json`` (the episode summary) is written there as soon as
-        each instance finishes, and an instance whose file exists with the same config is loaded
-        instead of run again (resumable); a stored instance made with another config raises.
-        ``summary.json`` is rewritten after every instance.
+      out_dir: if given, ``instance-<seed>.json`` (the episode summary) is written there (atomically)
+        as soon as each instance finishes, and an instance whose file exists with the same config is
+        loaded instead of run again (resumable); a stored instance made with another config raises;
+        an unreadable one (truncated, not JSON) is reported by path (a warning, and
+        ``rerun_unreadable`` in the result) and run again. ``summary.json`` is rewritten after every
+        instance.
       progress: ``progress(row, resumed)`` after each instance (``row`` as in the returned rows).
 
     Returns:
       ``{"task", "demo_seed", "seeds", "ran", "successes", "failure_modules" (module -> count),
-      "rows"}``; one row per instance: seed, success, failure_module, reason, success metrics,
-      final c_pos [m] / c_ori [deg], wall time [s], resumed. An exception in an episode is recorded
-      as a failure (module ``"other"`` unless the episode named one) with its message.
+      "rerun_unreadable" (paths), "rows"}``; one row per instance: seed, success, failure_module,
+      reason, success metrics, final c_pos [m] / c_ori [deg], gradient health (skipped optimiser
+      updates, if the episode reports them), wall time [s], resumed. An exception in an episode is
+      recorded as a failure (its ``failure_module``, else ``"other"``) with its message.
     """
     import dataclasses
-    import json
     import time
     import traceback
+    import warnings
     from pathlib import Path
 
-    from ..pipeline import run_episode
+    from .. import pipeline
+    from ..errors import failure_module_of
+    from ..io import ResultFileError, read_json, write_json_atomic
 
     fingerprint = _sweep_fingerprint(config)
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, unreadable = [], []
 
     def summarise():
         ok = sum(bool(r["success"]) for r in rows)
@@ -137,39 +142,49 @@ def transfer_sweep(config, seeds, out_dir=None, progress=None) -> dict:
             "ran": len(rows),
             "successes": ok,
             "failure_modules": modules,
+            "rerun_unreadable": [str(p) for p in unreadable],
             "config": fingerprint,
             "rows": rows,
         }
 
+    def stored_instance(path):
+        if path is None or not path.is_file():
+            return None
+        try:
+            stored = read_json(path)
+        except ResultFileError as err:
+            warnings.warn(f"transfer sweep: {err}; running this instance again", stacklevel=3)
+            unreadable.append(path)
+            return None
+        if stored.get("sweep_config") != fingerprint:
+            raise ValueError(
+                f"{path} was made with another config than this sweep's; use another output_dir or remove it"
+            )
+        return stored
+
     for seed in seeds:
         seed = int(seed)
         path = out / f"instance-{seed}.json" if out is not None else None
-        resumed = False
-        if path is not None and path.is_file():
-            stored = json.loads(path.read_text())
-            if stored.get("sweep_config") != fingerprint:
-                raise ValueError(
-                    f"{path} was made with another config than this sweep's; use another output_dir or remove it"
-                )
-            summary, resumed = stored, True
-        else:
+        summary = stored_instance(path)
+        resumed = summary is not None
+        if summary is None:
             t0 = time.perf_counter()
             try:
-                summary = run_episode(dataclasses.replace(config, seed=seed)).summary
+                summary = pipeline.run_episode(dataclasses.replace(config, seed=seed)).summary
             except Exception as err:  # a crash is a failure with a cause, never hidden
                 summary = {
                     "task": config.task,
                     "seed": seed,
                     "demo_seed": int(config.demo_seed),
                     "success": False,
-                    "failure_module": "other",
+                    "failure_module": failure_module_of(err),
                     "failure": f"{type(err).__name__}: {err}",
                     "traceback": traceback.format_exc(),
                     "wall_time_s": time.perf_counter() - t0,
                 }
             summary["sweep_config"] = fingerprint
             if path is not None:
-                path.write_text(json.dumps(summary, indent=2, default=str))
+                write_json_atomic(path, summary)
         success = bool(summary.get("success"))
         row = {
             "seed": seed,
@@ -179,12 +194,14 @@ def transfer_sweep(config, seeds, out_dir=None, progress=None) -> dict:
             "success_metrics": summary.get("success_metrics"),
             "final_c_pos_m": summary.get("final_c_pos_m"),
             "final_c_ori_deg": summary.get("final_c_ori_deg"),
+            "gradient_health": summary.get("gradient_health"),
+            "skipped_gradient_steps": summary.get("skipped_gradient_steps"),
             "wall_time_s": summary.get("wall_time_s"),
             "resumed": resumed,
         }
         rows.append(row)
         if out is not None:
-            (out / "summary.json").write_text(json.dumps(summarise(), indent=2, default=str))
+            write_json_atomic(out / "summary.json", summarise())
         if progress is not None:
             progress(row, resumed)
     return summarise()
