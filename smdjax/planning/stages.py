@@ -37,7 +37,7 @@ AUXILIARY_OPERATIONS = ("grasp", "lift", "hold", "release", "grasp_lift", "scoop
 * ``release``: open the gripper on a held keypoint.
 * ``grasp_lift``: ``grasp`` then ``lift`` in one stage.
 * ``scoop``: with a held rigid tool, sweep through the loose particles (peanuts) and raise the tool
-  by ``height_m``. (An addition to the four primitives of the issue, needed by the peanuts task.)
+  by ``height_m``. (Not named in the paper; the peanuts task needs it.)
 * ``carry``: move a held rigid tool, keeping its tilt, to where the task pours from (the peanuts
   scoop, lip up, over the bag opening).
 * ``pour``: tip a held rigid tool forward by ``angle_deg`` about its width axis and hold it while
