@@ -327,16 +327,31 @@ def uses_dense_model(config) -> bool:
     return tracked or transferred
 
 
-def check_dense_checkpoint(path: str | os.PathLike | None, option: str = "dense.checkpoint"):
-    """Load and verify the dense checkpoint at ``path`` (None: the committed one); returns the
-    model. A missing, corrupt (checksum) or mismatched checkpoint raises :class:`ConfigError`."""
+def check_dense_checkpoint(path: str | os.PathLike | None, option: str = "dense.checkpoint") -> None:
+    """Load and verify the dense checkpoint at ``path`` (None: the committed one). A missing,
+    corrupt (checksum) or mismatched checkpoint raises :class:`ConfigError`. A checkpoint folder
+    whose files are unchanged since it was verified (same sizes and modification times) is not
+    loaded again (an episode validated by the runner and again by the pipeline loads it once)."""
     from .dense import CheckpointError, load_model
+    from .dense.checkpoint import DEFAULT_CHECKPOINT
 
+    folder = os.fspath(DEFAULT_CHECKPOINT if path is None else path)
     try:
-        return load_model(path)
+        stamp = tuple((e.name, e.stat().st_size, e.stat().st_mtime_ns) for e in sorted(os.scandir(folder), key=str))
+    except OSError:
+        stamp = None
+    if stamp is not None and _VERIFIED_CHECKPOINTS.get(folder) == stamp:
+        return
+    try:
+        load_model(path)
     except CheckpointError as err:
         shown = None if path is None else os.fspath(path)
         raise ConfigError(option, shown, f"a readable, verified checkpoint: {err}") from None
+    if stamp is not None:
+        _VERIFIED_CHECKPOINTS[folder] = stamp
+
+
+_VERIFIED_CHECKPOINTS: dict[str, tuple] = {}
 
 
 # --------------------------------------------------------------------------------------------

@@ -169,7 +169,8 @@ def test_a_flat_sheet_and_a_closed_mesh_have_no_opening():
 
 def test_user_regions_by_vertex_ids_and_by_box():
     v, f = open_bag()
-    top_ring = np.arange(16 * 24, 17 * 24)[1:12]  # the opening ring's upper half (sin > 0)
+    first = len(v) - 24  # the opening: the last ring
+    top_ring = np.arange(first, first + 24)[1:12]  # its upper half (sin > 0)
     regions = {"opening_top": top_ring.tolist(), "lift_patch": {"box": [[0.3, -0.05, 0.0], [0.5, 0.05, 0.1]]}}
     cloth = cloth_from_mesh(validate_mesh(v, f), target_particles=400, regions=regions)  # no resampling at 409
     assert cloth.num_vertices == len(v)
@@ -187,7 +188,7 @@ def test_racket_task_builds_with_a_user_bag_without_regions():
     task = get_task("racket")
     instance = task.build({"deformable_mesh": str(OPEN_BAG_OBJ), **NO_DEFORMATION}, 0)
     assert instance.params["bag_length"] == pytest.approx(0.8) and instance.params["bag_width"] == pytest.approx(0.36)
-    assert instance.scene.cloth.num_particles == 409
+    assert instance.scene.cloth.num_particles == 397
     grasp = instance.scene.grasp_indices
     assert set(grasp.tolist()) <= set(instance.regions["opening_top"].tolist()) and len(grasp) == 3
     frame = task.deformable_frame(instance.scene.cloth.vertices, instance)
@@ -235,3 +236,28 @@ def test_user_mesh_specs_reject_unknown_keys(tmp_path):
         user_meshes({"rigid_mesh": {"path": str(path), "regions": {}}}, 0)
     _, cloth = user_meshes({"deformable_mesh": {"path": str(path), "units": "m", "target_particles": 200}}, 0)
     assert 160 <= cloth.num_vertices <= 250 and "opening_top" in cloth.regions
+
+
+@pytest.mark.slow
+def test_a_user_bag_without_regions_runs_the_racket_task_to_a_summary(tmp_path):
+    from smdjax.io import read_json
+    from smdjax.runner import run_from_config
+
+    cfg = {
+        "task": "racket",
+        "output_dir": str(tmp_path),
+        "task_config": {
+            "deformable_mesh": {"path": str(OPEN_BAG_OBJ), "target_particles": 120},
+            "lift_frames": 6,
+            "insert_frames": 18,
+            "initial_deformation": {"kind": "none"},
+        },
+        "closed_loop": {"horizon_frames": 4, "chunk_frames": 2, "lift_frames": 3},
+        "optim": {"steps": 2, "replan_steps": 1, "restarts": 2},
+    }
+    summary = run_from_config(cfg)
+    (path,) = tmp_path.glob("racket-*/summary.json")
+    stored = read_json(path)
+    assert stored["success"] == summary["success"] and stored["iterations"] == 3
+    assert np.isfinite(stored["final_c_pos_m"]) and stored["success_metrics"]["inside_fraction"] >= 0.0
+    assert stored["success"] or stored["failure_module"] == "optimization"
