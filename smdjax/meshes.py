@@ -525,6 +525,11 @@ def cloth_from_mesh(
     from .geometry import farthest_point_sampling
 
     v, f = _resample(mesh, target_particles)
+    if boundary_loops(f) == [] and boundary_loops(mesh.faces) != []:
+        raise MeshError(
+            f"{mesh.source}: resampling to {v.shape[0]} particles closed the mesh's open edges (its opening); "
+            f"raise target_particles (the file has {mesh.vertices.shape[0]} vertices)"
+        )
     centre, axes = principal_frame(v, f)
     local = (v - centre) @ axes
     local[:, 2] -= local[:, 2].min()

@@ -196,6 +196,12 @@ def test_racket_task_builds_with_a_user_bag_without_regions():
     np.testing.assert_allclose(frame[:2], instance.extras["bag_pose"][:2], atol=0.01)
 
 
+def test_resampling_that_closes_the_opening_is_an_error():
+    v, f = open_bag()  # 5 cm thick: cells of ~8 cm for 120 particles weld the opening shut
+    with pytest.raises(MeshError, match="closed the mesh's open edges.*raise target_particles"):
+        cloth_from_mesh(validate_mesh(v, f), target_particles=120)
+
+
 def test_missing_regions_say_how_to_set_them():
     box = trimesh.creation.box((0.3, 0.2, 0.05))
     cloth = cloth_from_mesh(validate_mesh(box.vertices, box.faces), target_particles=100)
@@ -247,7 +253,7 @@ def test_a_user_bag_without_regions_runs_the_racket_task_to_a_summary(tmp_path):
         "task": "racket",
         "output_dir": str(tmp_path),
         "task_config": {
-            "deformable_mesh": {"path": str(OPEN_BAG_OBJ), "target_particles": 120},
+            "deformable_mesh": str(OPEN_BAG_OBJ),
             "lift_frames": 6,
             "insert_frames": 18,
             "initial_deformation": {"kind": "none"},

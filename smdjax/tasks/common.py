@@ -269,7 +269,7 @@ def require_regions(task: str, mesh: ClothMesh, names) -> None:
             "the regions opening, opening_top, opening_bottom, closed_end, top, bottom, front and back are "
             "found automatically (the longest boundary loop is the opening); set the others in the task "
             f"config: task_config.deformable_mesh.regions.{missing[0]}=[vertex ids of the file] or "
-            f"{{box: [[x0, y0, z0], [x1, y1, z1]]}} in metres (docs/tasks.md, 'User meshes')"
+            f"{{box: [[x0, y0, z0], [x1, y1, z1]]}} in metres (docs/tasks.md, 'User objects')"
         )
 
 
