@@ -9,9 +9,11 @@ is allowed::
 
     optim.steps=0 is not allowed: optim.steps must be an integer >= 1
 
-Adding an option: append a :class:`Rule` to :data:`EPISODE_RULES` (or a pattern to
-:data:`TASK_CONFIG_RULES`) with one of the check factories below (:func:`integer`,
-:func:`number`, :func:`choice`, :func:`value_range`, :func:`optional`, ...).
+Adding an option: add a :class:`Rule` to the table in :func:`_episode_rules` (a rule between
+options to :data:`CROSS_RULES`, a task option pattern to :data:`TASK_CONFIG_RULES`) with one of
+the check factories below (:func:`integer`, :func:`number`, :func:`choice`, :func:`value_range`,
+:func:`optional`, ...). A rule whose attribute the config does not have is skipped, so a rule may
+name an option before :class:`~smdjax.pipeline.EpisodeConfig` has it.
 
 The runner (``smdjax.runner``) calls this before the episode; notebooks may call it themselves.
 """
