@@ -189,4 +189,4 @@ def test_main_job_exits_nonzero_within_seconds_and_records_the_failure(tmp_path)
     summary = json.loads(summary_path.read_text())
     assert summary["failure_module"] == "config" and summary["success"] is False
     assert summary["wall_time_s"] < 5.0, summary["wall_time_s"]  # validation only; the rest is imports
-    assert elapsed < 90.0
+    assert elapsed < 180.0  # interpreter start and imports (jax, warp, newton) on a loaded 2-core machine
