@@ -32,7 +32,7 @@ def episode_config(cfg) -> EpisodeConfig:
         task_config=dict(c.get("task_config") or {}),
         seed=int(c.get("seed", 0)),
         demo_seed=int(c.get("demo", {}).get("seed", 0)),
-        transfer=str(c.get("demo", {}).get("transfer", "template")),
+        transfer=str(c.get("demo", {}).get("transfer", "dense")),
         backend=c.get("sim", {}).get("backend", "newton"),
         planner=c.get("planner", "offline"),
         num_rigid_keypoints=int(c["sparse"]["num_rigid_keypoints"]),
@@ -41,7 +41,6 @@ def episode_config(cfg) -> EpisodeConfig:
         horizon_frames=int(c["closed_loop"]["horizon_frames"]),
         chunk_frames=int(c["closed_loop"]["chunk_frames"]),
         lift_frames=int(c["closed_loop"]["lift_frames"]),
-        observation=obs.get("mode", "camera"),
         observation_seed=int(obs.get("seed", 0)),
         cameras=dict(obs.get("cameras") or {}),
         tracker=TrackerConfig(**(obs.get("tracker") or {})),
@@ -77,12 +76,9 @@ def run_from_config(cfg) -> dict:
         f"{status}: {summary.get('failure') or summary['success_reason']}\n"
         f"  final c_pos = {summary['final_c_pos_m']:.4f} m, final c_ori = {summary['final_c_ori_deg']:.2f} deg, "
         f"iterations = {summary['iterations']}, wall time = {summary['wall_time_s']:.1f} s\n"
-        f"  planner = {summary['planner']}, observation = {summary['observation']}"
-        + (
-            f" (keypoint tracking error mean {summary['tracking_keypoint_error_mean_m']:.4f} m)"
-            if summary.get("tracking_keypoint_error_mean_m") is not None
-            else ""
-        )
-        + f", outputs in {out}"
+        f"  planner = {summary['planner']}, transfer = {summary['transfer_method']}, keypoint errors against "
+        f"the truth: transfer {summary['transfer_keypoint_error_mean_m']:.4f} m, tracking "
+        f"{summary['tracking_keypoint_error_mean_m'] or float('nan'):.4f} m, rigid "
+        f"{summary['rigid_keypoint_error_final_m']:.4f} m; outputs in {out}"
     )
     return summary

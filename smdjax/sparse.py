@@ -115,7 +115,7 @@ def sparse_correspondences(
     chosen = np.asarray(geometry.farthest_point_sampling(kr[candidates], n, 0))
     rigid_idx = candidates[chosen]
     deform_idx = nearest_d[rigid_idx]
-    plane_order = _best_plane_triple(np.asarray(kr)[rigid_idx], np.asarray(kd)[deform_idx])
+    plane_order = best_plane_triple(np.asarray(kr)[rigid_idx], np.asarray(kd)[deform_idx])
     return SparseCorrespondences(
         rigid_indices=rigid_idx.astype(np.int32),
         deformable_indices=deform_idx.astype(np.int32),
@@ -126,7 +126,7 @@ def sparse_correspondences(
     )
 
 
-def _best_plane_triple(rigid: np.ndarray, deformable: np.ndarray) -> np.ndarray:
+def best_plane_triple(rigid: np.ndarray, deformable: np.ndarray) -> np.ndarray:
     """Indices of the triple (FPS order first) whose two triangles are both well shaped.
 
     The paper uses the first three FPS-selected pairs; if that triple is (nearly) collinear on

@@ -77,12 +77,12 @@ class TrackerConfig:
         noise: 2 mm depth noise gives ~2.3 mm), the prediction is kept unchanged; 0 always corrects.
       max_points: observed deformable points used per correction (random subset, seeded).
       min_points: fewer observed deformable points than this raise :class:`TrackingError`.
-      dense: what the dense model (:mod:`smdjax.dense`, committed checkpoint) does in the closed
-        loop: ``"off"``; ``"report"`` (default) tracks the C_sparse deformable keypoints from the
-        first observed cloud into each new one and reports its error, without using it (on a worker
-        thread, off the closed loop's path: ``estimate`` returns a ``dense_pending`` future and
-        :meth:`Observer.finish` waits for it); ``"anchor"`` (synchronous) also pulls the belief's
-        keypoint particles towards the confident matches.
+      dense: what the dense model (:mod:`smdjax.dense`) does in the closed loop: ``"anchor"``
+        (default, the paper's tracking with C_dense) matches the C_sparse deformable keypoints from the
+        first observed cloud into each new one and pulls the belief's keypoint particles towards the
+        confident matches; ``"report"`` computes the matches without using them (on a worker thread:
+        ``estimate`` returns a ``dense_pending`` future and :meth:`Observer.finish` waits for it);
+        ``"off"``.
       w_dense: anchor weight of a dense match (times its confidence) in ``"anchor"`` mode.
     """
 
@@ -98,7 +98,7 @@ class TrackerConfig:
     innovation_gate: float = 0.003
     max_points: int = 1024
     min_points: int = 20
-    dense: str = "report"
+    dense: str = "anchor"
     w_dense: float = 1.0
 
 
@@ -289,6 +289,8 @@ def correct(
     visible_faces = np.asarray(visible_faces, bool)
     if visible_faces.shape != (model.faces.shape[0],):
         raise ValueError(f"visible_faces must have shape ({model.faces.shape[0]},), got {visible_faces.shape}")
+    # the compiled registration depends on the energy's options only: one program for every caller
+    config = dataclasses.replace(config, dense="off", w_dense=0.0)
     args = (
         jnp.asarray(prior_positions, jnp.float32),
         jnp.asarray(padded),
@@ -387,20 +389,21 @@ def fit_loose_particles(
 
 @dataclasses.dataclass
 class Observer:
-    """The closed loop's view of one world: cameras + cloth model + seeded noise.
+    """The agent's registration of its belief to percepts: cameras + its cloth model + seeded subsampling.
 
-    ``see(true_q, rigid_pose)`` renders the *simulated world* (the only place ground truth is read:
-    it stands in for the real cameras) and returns segmented clouds; ``estimate(prior_q, clouds,
-    rigid_pose, anchors...)`` turns the belief's prediction ``prior_q (P_total, 3)`` into a corrected
-    belief using those clouds only. Loose pieces (peanuts) are re-fitted as spheres. ``timing``
-    accumulates the wall time of each part (:meth:`timing_report`); call :meth:`finish` at the end of
-    an episode.
+    ``estimate(prior_q, clouds, rigid_pose, anchors...)`` turns the belief's prediction
+    ``prior_q (P_total, 3)`` into a corrected belief using the observed clouds only
+    (``{"deformable": (N, 3), "loose": (M, 3), ...}``, e.g. :attr:`smdjax.interface.Percept.clouds`).
+    Loose pieces (peanuts) are re-fitted as spheres. ``timing`` accumulates the wall time of each
+    part (:meth:`timing_report`); call :meth:`finish` at the end of an episode.
     """
 
     scene: object
     cameras: tuple
     config: TrackerConfig
     seed: int = 0
+    # the C_dense model for ``dense != "off"``: a function returning it (default: the committed checkpoint)
+    dense_model: object = None
 
     def __post_init__(self):
         if self.config.dense not in ("off", "report", "anchor"):
@@ -428,7 +431,7 @@ class Observer:
     def timing_report(self) -> dict:
         """``{part: seconds, ..., "total": seconds, "calls": {part: count}, "background": {part: seconds}}``
         of the observer's work so far. ``total`` is the closed loop's wait for the observer (parts
-        ``render``, ``visibility``, ``registration``, ``dense_load``, ``dense_embed``, ``dense_wait``,
+        ``visibility``, ``registration``, ``dense_load``, ``dense_embed``, ``dense_wait``,
         ``loose_fit``, and the pipeline's ``belief_rollout``); ``background`` is the work of the dense
         report's worker thread, overlapped with the closed loop."""
         fore = {k: v for k, v in self.timing.items() if not k.startswith(BACKGROUND)}
@@ -466,7 +469,7 @@ class Observer:
         from .dense import KeypointTracker, load_model
 
         with self.timed(prefix + "dense_load"):
-            model = load_model()
+            model = self.dense_model() if self.dense_model is not None else load_model()
         with self.timed(prefix + "dense_embed"):
             self.dense_tracker = KeypointTracker(model, points, keypoints)
 
@@ -486,18 +489,6 @@ class Observer:
                 self._dense_worker.shutdown(wait=True)
             self._dense_worker = None
             self._dense_started.result()  # a failure to build the tracker is raised here, with its cause
-
-    def see(self, true_q: np.ndarray, rigid_pose: np.ndarray) -> dict:
-        """Observe the world: ``{"deformable": (N, 3), "loose": (M, 3), "rigid": (K, 3)}`` [m]."""
-        from . import observe
-
-        with self.timed("render"):
-            obs = observe.observe(self.cameras, observe.scene_meshes(self.scene, true_q, rigid_pose), rng=self.rng)
-        return {
-            "deformable": obs.object_cloud(observe.DEFORMABLE_ID).points,
-            "loose": obs.object_cloud(observe.LOOSE_ID).points,
-            "rigid": obs.object_cloud(observe.RIGID_ID).points,
-        }
 
     def estimate(
         self,

@@ -20,20 +20,21 @@ def _rigid_world(pose, body_points):
 
 
 def episode_figure(record, path: Path) -> None:
-    """PNG: demo final state with K_r (blue), K_d (red) and C_sparse pairs (green), plus loss curves."""
+    """PNG: the agent's model of the demonstration's final state with K_r (blue), K_d (red) and the
+    C_sparse pairs (green), plus the loss curves."""
     fig = plt.figure(figsize=(12, 4.5))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
-    q = record.demo_trajectory[-1]
+    lesson = record.lesson
+    q = lesson.final_positions
     ax.scatter(*q.T, s=2, c="0.7")
-    kr = _rigid_world(record.demo_poses[-1], record.rigid_keypoints_body)
-    kd = q[record.deformable_skeleton]
+    kr = _rigid_world(lesson.final_tool_pose, lesson.rigid_keypoints)
+    kd = lesson.skeleton_final
     ax.scatter(*kr.T, s=12, c="tab:blue", label="K_r")
     ax.scatter(*kd.T, s=12, c="tab:red", label="K_d")
-    corr = record.correspondences
-    if corr is not None:
-        for i, j in zip(corr.rigid_indices, corr.deformable_indices):
-            ax.plot(*np.stack([kr[i], kd[j]]).T, c="tab:green", lw=2)
-    ax.set_title("demonstration: keypoints and C_sparse")
+    corr = lesson.correspondences
+    for i, j in zip(corr.rigid_indices, corr.deformable_indices):
+        ax.plot(*np.stack([kr[i], kd[j]]).T, c="tab:green", lw=2)
+    ax.set_title("demonstration (the agent's model): keypoints and C_sparse")
     ax.legend(loc="upper left")
     ax.set_box_aspect((np.ptp(q[:, 0]) + 1e-3, np.ptp(q[:, 1]) + 1e-3, max(np.ptp(q[:, 2]), 0.05)))
     ax2 = fig.add_subplot(1, 2, 2)
@@ -45,7 +46,8 @@ def episode_figure(record, path: Path) -> None:
     ax2.set_yscale("log")
     ax2.set_xlabel("optimiser iteration")
     ax2.set_ylabel("loss (unperturbed world)")
-    ax2.legend()
+    if record.loss_history:
+        ax2.legend()
     ax2.set_title("loss")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

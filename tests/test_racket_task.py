@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from smdjax import geometry
+from smdjax.errors import EpisodeError
 from smdjax.optim import OptimConfig
-from smdjax.pipeline import EpisodeConfig, run_episode
+from smdjax.pipeline import ERROR_MODULES, EpisodeConfig, run_episode
 from smdjax.sim import get_backend
 from smdjax.tasks import get_task, registered_tasks
 
@@ -59,39 +60,54 @@ def test_demonstration_succeeds_and_bad_trajectories_fail(demo):
 
 # After each correction the belief explains the 2 mm-noise clouds within this RMS distance [m].
 SURFACE_TOLERANCE = 0.006
+FAST_DEFORMATION = {"kind": "pinch_drag", "move_frames": 3, "settle_frames": 6}
 
 
-@pytest.mark.parametrize("observation", ["camera", "privileged"])
-def test_episode_smoke_runs_all_stages(observation):
-    deformation = {"kind": "pinch_drag" if observation == "camera" else "none", "move_frames": 3, "settle_frames": 6}
+@pytest.fixture(scope="module")
+def novel_episode():
+    """A one-shot transfer at tiny resolution: demonstration seed 0, execution seed 3, honest defaults."""
     config = EpisodeConfig(
-        task_config=dict(TINY, initial_deformation=deformation),
+        task_config=dict(TINY, initial_deformation=FAST_DEFORMATION),
+        seed=3,
+        demo_seed=0,
         horizon_frames=8,
         chunk_frames=4,
         lift_frames=4,
-        observation=observation,
         optim=OptimConfig(steps=2, replan_steps=1, restarts=2),
     )
-    record = run_episode(config)
-    s = record.summary
+    return run_episode(config)
+
+
+def test_episode_smoke_runs_all_stages_on_a_novel_instance(novel_episode):
+    s = novel_episode.summary
     assert s["executed_stages"] == s["stages"] and len(s["stages"]) >= 2
-    assert s["planner"] == "offline" and s["observation"] == observation
-    for key in ("success", "final_c_pos_m", "final_c_ori_deg", "iterations", "wall_time_s"):
-        assert key in s
+    assert s["planner"] == "offline" and s["observation"] == "camera"
     assert np.isfinite(s["final_c_pos_m"]) and s["iterations"] == 2 + 1
-    assert s["skipped_gradient_steps"] == 0  # every update had a finite gradient through Newton
+    assert s["gradient_health"] == 0.0  # every update had a finite gradient through Newton
+    assert s["success"] is (s["failure_module"] is None)
+    if not s["success"]:
+        assert s["failure_module"] in ERROR_MODULES
+    # the honest defaults: dense transfer, a world the agent's model does not know
+    assert s["transfer_method"] == "dense" and s["transfer_dense"]["keypoints"] == 40
+    assert set(s["physics_mismatch"]) == {"stretch_stiffness", "bend_stiffness", "damping", "friction", "particle_mass"}
+    assert all(0 < abs(v) < 0.3 for v in s["physics_mismatch"].values())
+    assert s["initial_deformation"]["kind"] == "pinch_drag"
+    # scored with the truth after the episode: nonzero and plausible errors
+    assert 0.0 < s["transfer_keypoint_error_mean_m"] < 0.15
+    assert 0.0 < s["tracking_keypoint_error_mean_m"] < 0.15
+    assert 0.0 < s["rigid_keypoint_error_final_m"] < 0.1
+    # the belief was corrected after the lift and after each executed chunk
+    assert [t["frame"] for t in s["tracking"]] == [4, 8, 12]
+    assert all(t["observed_deformable_points"] >= 20 for t in s["tracking"])
+    assert all(t["surface_distance_m"] < SURFACE_TOLERANCE for t in s["tracking"])
     # robot B's arm base was placed from the demonstration, and the report uses that base
     assert s["arm_base_placement"]["reachable_fraction"] == 1.0
     assert np.allclose(s["arm_reachability"]["arm_base_pose"], s["arm_base_placement"]["arm_base_pose"], atol=1e-6)
-    if observation == "camera":
-        assert s["initial_deformation"]["kind"] == "pinch_drag"
-        # t = 0, after the lift, after each executed chunk
-        assert [t["frame"] for t in s["tracking"]] == [0, 4, 8, 12]
-        assert all(t["observed_deformable_points"] >= 20 for t in s["tracking"])
-        assert all(t["surface_distance_m"] < SURFACE_TOLERANCE for t in s["tracking"])
-        assert np.isfinite(s["tracking_keypoint_error_max_m"])
-    else:
-        assert s["tracking"] == [] and s["tracking_keypoint_error_mean_m"] is None
+
+
+def test_bad_transfer_option_is_refused():
+    with pytest.raises(EpisodeError, match="demo.transfer must be one of"):
+        run_episode(EpisodeConfig(transfer="nearest"))
 
 
 def test_user_meshes_by_path(tmp_path):
@@ -109,23 +125,3 @@ def test_user_meshes_by_path(tmp_path):
     sheet.export(cloth_path)
     with pytest.raises(ValueError, match="no region"):
         get_task("racket").build(dict(TINY, deformable_mesh=str(cloth_path)), 0)
-
-
-def test_dense_transfer_to_a_novel_bag_and_bad_option():
-    """The deformable keypoints of the demonstration bag moved to another bag through C_dense
-    (privileged observation: no registration here; tests/test_dense_transfer.py checks the
-    snapping against known answers)."""
-    from smdjax import pipeline
-
-    task = get_task("racket")
-    demo_inst, novel = task.build(TINY, 0), task.build(TINY, 3)
-    config = EpisodeConfig(task_config=TINY, observation="privileged", transfer="dense")
-    keypoints = demo_inst.deformable_skeleton[:6]
-    template = novel.deformable_skeleton[:6]
-    particles, record = pipeline._dense_transfer(config, demo_inst, novel, keypoints, template)
-    assert particles.shape == (6,) and particles.dtype == np.int32
-    assert np.all((particles >= 0) & (particles < novel.scene.cloth.num_particles))
-    assert record["method"] == "dense" and record["fallback_to_template"] == record["low_confidence"]
-    assert 0.0 <= record["dense_within_5pct_diagonal"] <= 1.0 and np.isfinite(record["dense_error_mean_m"])
-    with pytest.raises(ValueError, match="transfer must be 'template' or 'dense'"):
-        run_episode(EpisodeConfig(transfer="nearest"))

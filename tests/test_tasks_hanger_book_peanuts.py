@@ -155,11 +155,14 @@ def test_peanuts_grasp_and_lift_options():
         task.build(dict(SMALL, grasp_count=len(opening) + 1), 0)
     pulled = task.build(dict(SMALL, lift_pull=0.05), 0)
     _, demo_targets = task.demo_trajectory(pulled)
-    lift = task.lift_targets(pulled, 10)
+    held = task.grasp_particles(pulled, int(pulled.deformable_skeleton[0]), 3)
+    np.testing.assert_array_equal(held, pulled.scene.grasp_indices)
+    rest = pulled.scene.cloth.vertices[held]
+    lift = task.lift_targets(pulled, rest, 10, task.default_lift_height(pulled))
     bag = np.asarray(pulled.extras["bag_pose"], np.float64)
     inv = common.inverse(bag)
-    start = transform_points_np(inv, pulled.scene.cloth.vertices[pulled.scene.grasp_indices])
-    for final in (demo_targets[-1, :, :3], lift[-1, :, :3]):
+    start = transform_points_np(inv, rest)
+    for final in (demo_targets[-1, :, :3], lift[-1]):
         moved = transform_points_np(inv, final) - start
         np.testing.assert_allclose(moved.mean(0), [-0.05, 0.0, task.default_config()["lift_height"]], atol=1e-6)
 
@@ -210,18 +213,18 @@ def test_user_meshes(tmp_path):
 
 @pytest.mark.parametrize("name", ["hanger", "book"])
 def test_pipeline_grasp_and_lift_follow_the_demonstration(name):
-    """The pipeline's lift stage holds the demonstration's patch and moves it as the demonstration
+    """The plan's lift stage holds the demonstration's patch and moves it as the demonstration
     does; the rigid grasp_lift primitive starts at the given pose and ends where the demo slides in."""
     task = get_task(name)
     inst = task.build(SMALL, 0)
-    held = task.grasp_particles(inst, int(inst.deformable_skeleton[0]))
+    held = task.grasp_particles(inst, int(inst.deformable_skeleton[0]), 3)
     np.testing.assert_array_equal(np.sort(held), np.sort(inst.scene.grasp_indices))
     demo_poses, demo_targets = task.demo_trajectory(inst)
-    lift = task.lift_targets(inst, 10)
-    assert lift.shape == (11, held.size, 4) and np.all(lift[:, :, 3] == 1.0)
+    lift = task.lift_targets(inst, inst.scene.cloth.vertices[held], 10, task.default_lift_height(inst))
+    assert lift.shape == (11, held.size, 3)
     lifted = int(np.argmax(demo_targets[:, 0, 3] > 0)) + inst.extras["config"]["frames"]["lift"]
     rows = slice(None) if name == "book" else inst.extras["grasp_sides"]["right"]
-    np.testing.assert_allclose(lift[-1, rows, :3], demo_targets[lifted, rows, :3], atol=1e-5)
+    np.testing.assert_allclose(lift[-1, rows], demo_targets[lifted, rows, :3], atol=1e-5)
     path = task.rigid_primitive(inst, "grasp_lift", inst.rigid_initial_pose, {"height_m": 0.05})
     np.testing.assert_allclose(path[0], inst.rigid_initial_pose, atol=1e-6)
     assert np.all(np.isfinite(path)) and np.allclose(np.linalg.norm(path[:, 3:], axis=1), 1.0, atol=1e-5)

@@ -199,18 +199,24 @@ def test_innovation_gate_needs_no_iterations_and_matches_the_full_registration()
     assert gated.energy_after == gated.energy_before
 
 
+def _see(scene, cameras, q, pose, seed=0) -> dict:
+    """The clouds the world's cameras would give the agent of the scene at ``q``."""
+    obs = observe.observe(cameras, observe.scene_meshes(scene, q, pose), rng=np.random.default_rng(seed))
+    return {"deformable": obs.object_cloud(observe.DEFORMABLE_ID).points, "loose": np.zeros((0, 3))}
+
+
 def test_observer_records_time_per_part():
     scene = tiny_scene(grasp=False)
     q = scene.initial_positions()
     cams = observe.cameras_from_config({"depth_noise_std": 0.002, "width": 128, "height": 96})
     observer = tracking.Observer(scene, cams, tracking.TrackerConfig(dense="off"))
     pose = np.array([5.0, 5.0, 5.0, 0, 0, 0, 1.0])
-    est, info = observer.estimate(q, observer.see(q, pose), pose)
+    est, info = observer.estimate(q, _see(scene, cams, q, pose), pose)
     assert info["prediction_accepted"]
     np.testing.assert_array_equal(est, q)
     report = observer.timing_report()
-    assert report["calls"] == {"registration": 1, "render": 1}  # w_model = 0: no visibility ray casts
-    assert report["total"] == pytest.approx(report["registration"] + report["render"], abs=2e-3)
+    assert report["calls"] == {"registration": 1}  # w_model = 0: no visibility ray casts
+    assert report["total"] == pytest.approx(report["registration"], abs=2e-3)
 
 
 def test_rigid_mesh_is_the_first_scene_mesh():
@@ -232,10 +238,10 @@ def test_dense_report_runs_in_the_background_and_equals_the_synchronous_tracker(
     observer = tracking.Observer(scene, cams, tracking.TrackerConfig(dense="report"))
     pose = np.array([5.0, 5.0, 5.0, 0, 0, 0, 1.0])
     keypoints = np.arange(0, scene.cloth.num_particles, 7)[:4]
-    first = observer.see(q, pose)
+    first = _see(scene, cams, q, pose)
     observer.start_dense(first, keypoints, q)
     moved = q + np.array([0.01, 0.0, 0.0], np.float32)
-    second = observer.see(moved, pose)
+    second = _see(scene, cams, moved, pose)
     _, info = observer.estimate(moved, second, pose)
     pending = info["dense_pending"]
     observer.finish()

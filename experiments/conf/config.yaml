@@ -7,21 +7,20 @@ defaults:
 seed: 0          # execution instance (task.seed)
 demo:
   seed: 0        # demonstration instance; differs from seed for one-shot transfer
-  transfer: template  # deformable keypoints on a novel instance: template (ordered skeleton) | dense (C_dense)
-# overrides of the task's DEFAULT_CONFIG (new keys take a leading +, e.g. +task_config.subtype=badminton)
-task_config:
-  # The main job starts from the rest shape: with the library default (pinch_drag) the closed loop
-  # on racket seed 0 ends 88% inside (needs 95%), measured; task_config.initial_deformation.kind=pinch_drag
-  initial_deformation:
-    kind: none
+  # keypoints on a novel instance (seed != demo.seed): dense (C_dense matches on the observed clouds;
+  # low-confidence ones take the agent's own template order) | template (the agent's template order)
+  transfer: dense
+# overrides of the task's DEFAULT_CONFIG (new keys take a leading +, e.g. +task_config.subtype=badminton).
+# Each instance draws its initial deformation (default pinch_drag) and its physics (physics_mismatch:
+# +-30% around nominal; +task_config.physics_mismatch=false switches it off); the agent's model keeps nominal.
+task_config: {}
 sim:
   backend: newton
 planner: offline
 observation:
-  mode: camera     # camera: the closed loop sees only depth-camera clouds + own poses | privileged
   seed: 0          # sensor noise / subsampling
   cameras: {}      # overrides of smdjax.observe.DEFAULT_CAMERA_CONFIG (intrinsics, views, depth_noise_std)
-  tracker: {}      # overrides of smdjax.tracking.TrackerConfig (iterations, w_edge, ...)
+  tracker: {}      # overrides of smdjax.tracking.TrackerConfig (iterations, w_edge, dense: anchor|report|off, ...)
 sparse:
   num_rigid_keypoints: 40
   tau: 0.05

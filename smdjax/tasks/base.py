@@ -11,8 +11,10 @@ plain data in and out so the pipeline, the tests and the notebooks drive every t
 
 from __future__ import annotations
 
+import abc
+import copy
 import dataclasses
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -75,15 +77,91 @@ class SuccessReport:
     metrics: dict
 
 
-class Task(Protocol):
-    name: str
+class Task(abc.ABC):
+    """The contract between a task and the episode (:mod:`smdjax.pipeline`): every hook it calls.
 
-    def default_config(self) -> dict: ...
+    A task has two sides, like the episode (:mod:`smdjax.boundary`):
 
-    def build(self, config: dict, seed: int) -> TaskInstance: ...
+    * **world hooks** (truth; decorated :func:`~smdjax.boundary.world_only` where they read the
+      instance): :meth:`build` draws an instance from a seed, :meth:`demonstrate` is the scripted
+      expert, :meth:`success` the success check;
+    * **agent hooks** (run on the agent's own model, never on the world's instance):
+      :meth:`agent_model` builds the agent's model of the scene from a percept and the tool's observed
+      cloud, and the motion primitives the plan's auxiliary stages use (:meth:`grasp_particles`,
+      :meth:`lift_targets`, :meth:`rigid_primitive`) read only that model.
 
-    def demonstrate(self, instance: TaskInstance, backend) -> Demonstration: ...
+    :meth:`deformable_frame` serves both: the success check on the truth, the agent on its model.
+    """
 
-    def deformable_frame(self, particle_q: np.ndarray, instance: TaskInstance) -> np.ndarray: ...
+    name: str = ""
+    #: robot B holds the tool from the start (its pose is then its own hand pose); otherwise the
+    #: tool lies in the scene and the agent estimates its pose from the rigid cloud before grasping.
+    tool_starts_in_hand: bool = False
+    #: camera views added to the default ones (name -> {"position", "target"}, see smdjax.observe),
+    #: for a scene whose tool starts outside the default views
+    extra_camera_views: dict = {}
 
-    def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport: ...
+    def default_config(self) -> dict:
+        """The task's full default config (a deep copy)."""
+        return copy.deepcopy(self.DEFAULT_CONFIG)
+
+    # ------------------------------------------------------------------ world
+    @abc.abstractmethod
+    def build(self, config: dict | None, seed: int) -> TaskInstance:
+        """Draw instance ``seed`` of the task (shape, placement) at rest."""
+
+    @abc.abstractmethod
+    def demonstrate(self, instance: TaskInstance, backend) -> Demonstration:
+        """The scripted expert's demonstration on ``instance``."""
+
+    @abc.abstractmethod
+    def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
+        """The task's success check of a final state ``particle_q (P, 3)`` [m], ``rigid_pose (7,)``."""
+
+    @abc.abstractmethod
+    def deformable_frame(self, particle_q: np.ndarray, instance: TaskInstance) -> np.ndarray:
+        """``(7,)`` pose of the deformable's frame in the state ``particle_q (P, 3)`` [m]."""
+
+    # ------------------------------------------------------------------ agent
+    @abc.abstractmethod
+    def agent_model(self, config: dict | None, percept, tool_cloud: np.ndarray, tool_pose: np.ndarray) -> TaskInstance:
+        """The agent's model of the scene: the task's own generator at quantities estimated from
+        ``percept`` (:class:`smdjax.world.Percept`) and ``tool_cloud (N, 3)`` [m] (the tool's observed
+        points in its frame), at nominal physics, its cloth registered to the observed cloud
+        (``scene.initial_particle_q``). ``tool_pose (7,)`` is where the agent believes the tool is."""
+
+    def grasp_particles(self, model: TaskInstance, keypoint_particle: int, count: int) -> np.ndarray:
+        """Particles ``(G,)`` of the agent's model robot A holds when it grasps at ``keypoint_particle``:
+        by default the ``count`` particles of the keypoint's opening region nearest to it."""
+        region = None
+        for name, idx in model.regions.items():
+            if name.startswith("opening") and keypoint_particle in set(np.asarray(idx).tolist()):
+                region = np.asarray(idx)
+                break
+        if region is None:
+            region = np.arange(model.scene.cloth.num_particles)
+        x = model.scene.initial_positions()
+        d = np.linalg.norm(x[region] - x[keypoint_particle], axis=1)
+        return np.sort(region[np.argsort(d)[:count]]).astype(np.int32)
+
+    def lift_offset(self, model: TaskInstance, height: float) -> np.ndarray:
+        """``(3,)`` [m] where robot A's lift by ``height`` [m] moves the held particles (default: straight up)."""
+        return np.array([0.0, 0.0, float(height)])
+
+    def lift_targets(self, model: TaskInstance, start: np.ndarray, num_frames: int, height: float) -> np.ndarray:
+        """Robot A's finger targets ``(num_frames + 1, G, 3)`` [m]: from ``start (G, 3)`` by
+        :meth:`lift_offset`, smoothly."""
+        s = np.linspace(0.0, 1.0, int(num_frames) + 1)
+        s = 0.5 - 0.5 * np.cos(np.pi * s)
+        offset = self.lift_offset(model, height)
+        return (np.asarray(start, np.float64)[None] + s[:, None, None] * offset).astype(np.float32)
+
+    def default_lift_height(self, model: TaskInstance) -> float:
+        """[m] robot A's lift when the plan gives none: the demonstration's (the task's ``lift_height``)."""
+        return float(model.extras["config"]["lift_height"])
+
+    def rigid_primitive(
+        self, model: TaskInstance, operation: str, start_pose: np.ndarray, params: dict | None = None
+    ) -> np.ndarray:
+        """A scripted tool motion ``(F + 1, 7)`` of an auxiliary stage, planned on the agent's model."""
+        raise ValueError(f"task {self.name!r} has no rigid primitive {operation!r}")

@@ -23,14 +23,18 @@ within ``success.max_axis_angle_deg`` of the backpack's bottom-to-opening axis a
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
+from .. import perception
+from ..boundary import world_only
 from ..scenes import backpack as backpack_scene
 from ..scenes import book as book_scene
 from ..scenes.primitives import transform_points_np
 from ..sim.base import ClothSpec, SceneSpec
 from . import common, register
-from .base import Demonstration, SuccessReport, TaskInstance
+from .base import Demonstration, SuccessReport, Task, TaskInstance
 
 # The backpack frame is fitted to back-panel vertices with template u above this (away from the
 # bottom gusset, which lifts with the front panel).
@@ -77,35 +81,60 @@ DEFAULT_CONFIG = {
 }
 
 
-@register("book")
-class BookTask:
-    name = "book"
+# Options of the task config the agent may read: its skills and its model's resolution, never the
+# instance's draw (shape ranges, placements, user meshes).
+_AGENT_KEYS = ("cell_size", "lead_share", "patch_margin", "insert_clearance", "entry_gap", "lift_height",
+               "hover_fraction", "lift_pull", "frames", "physics")  # fmt: skip
 
-    def default_config(self) -> dict:
-        return common.merge_config(DEFAULT_CONFIG, None)
+
+@register("book")
+class BookTask(Task):
+    name = "book"
+    DEFAULT_CONFIG = DEFAULT_CONFIG
 
     # ------------------------------------------------------------------ scene
+    @world_only
     def build(self, config: dict | None, seed: int | None = None) -> TaskInstance:
         """Sample a backpack, a book and their poses (``seed`` overrides ``config.seed``)."""
         cfg = common.merge_config(DEFAULT_CONFIG, config)
         seed = int(cfg["seed"] if seed is None else seed)
+        return self.assemble(cfg, self.sample(cfg, seed), seed)
+
+    @world_only
+    def sample(self, cfg: dict, seed: int) -> dict:
+        """The instance's random draw: ``backpack_params``, ``book_params``, ``rigid``, ``rigid_regions``,
+        ``cloth`` (a user ClothMesh or None), ``backpack_pose (7,)``, ``book_pose (7,)``."""
         rng = np.random.default_rng(seed)
-        phys = cfg["physics"]
         bp = backpack_scene.sample_backpack_params(rng, cfg["backpack_ranges"])
         kp = book_scene.sample_book_params(rng, cfg["book_ranges"])
         user_rigid, user_cloth = common.user_meshes(cfg, seed)
-        mesh = user_cloth or backpack_scene.make_backpack(bp, spacing=cfg["cell_size"])
         rigid = user_rigid or book_scene.make_book(kp, seed=seed)
         rigid_regions = (
             common.generic_rigid_regions(rigid.surface_points)
             if user_rigid
             else book_scene.book_regions(kp, rigid.surface_points)
         )
-        common.require_regions(self.name, mesh, ["front", "back"])
-
         yaw = np.deg2rad(rng.uniform(*cfg["backpack_yaw_range_deg"]))
         offset = rng.uniform(-1.0, 1.0, 2) * cfg["backpack_offset_range"]
         bag_pose = common.pose([offset[0] - 0.5 * bp.height - 0.1, offset[1], 0.0], common.yaw_quat(yaw))
+        b_yaw = np.deg2rad(rng.uniform(*cfg["book_yaw_range_deg"]))
+        lateral = rng.uniform(-1.0, 1.0) * cfg["book_offset_range"]
+        start_local = common.pose(
+            [bp.height + cfg["book_start_gap"] + 0.5 * kp.height, lateral, 0.5 * kp.thickness + 1e-3],
+            common.yaw_quat(b_yaw),
+        )
+        return {
+            "backpack_params": bp, "book_params": kp, "rigid": rigid, "rigid_regions": rigid_regions,
+            "cloth": user_cloth, "backpack_pose": bag_pose, "book_pose": common.compose(bag_pose, start_local),
+        }  # fmt: skip
+
+    def assemble(self, cfg: dict, draw: dict, seed: int) -> TaskInstance:
+        """The instance of ``draw`` (see :meth:`sample`) at the physics of ``cfg``."""
+        phys = cfg["physics"]
+        bp, kp = draw["backpack_params"], draw["book_params"]
+        mesh = draw.get("cloth") or backpack_scene.make_backpack(bp, spacing=cfg["cell_size"])
+        common.require_regions(self.name, mesh, ["front", "back"])
+        bag_pose = np.asarray(draw["backpack_pose"], np.float64)
         rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
         vertices = transform_points_np(bag_pose, rest)
 
@@ -117,14 +146,6 @@ class BookTask:
         patch = front[inner & (x[front] >= max(lead - m, 0.6 * cfg["cell_size"]))]
         grasp = np.sort(patch).astype(np.int32)
 
-        b_yaw = np.deg2rad(rng.uniform(*cfg["book_yaw_range_deg"]))
-        lateral = rng.uniform(-1.0, 1.0) * cfg["book_offset_range"]
-        start_local = common.pose(
-            [bp.height + cfg["book_start_gap"] + 0.5 * kp.height, lateral, 0.5 * kp.thickness + 1e-3],
-            common.yaw_quat(b_yaw),
-        )
-        book_initial = common.compose(bag_pose, start_local)
-
         cloth = ClothSpec(
             vertices=vertices,
             faces=mesh.faces,
@@ -134,7 +155,7 @@ class BookTask:
         )
         scene = SceneSpec(
             cloth=cloth,
-            rigid=rigid,
+            rigid=draw["rigid"],
             grasp_indices=grasp,
             frame_dt=phys["frame_dt"],
             substeps=int(phys["substeps"]),
@@ -154,7 +175,7 @@ class BookTask:
             deformable_skeleton=mesh.skeleton,
             deformable_template=mesh.template,
             regions=regions,
-            rigid_initial_pose=book_initial.astype(np.float32),
+            rigid_initial_pose=np.asarray(draw["book_pose"], np.float32),
             stages=common.load_stages(self.name),
             extras={
                 "config": cfg,
@@ -162,24 +183,50 @@ class BookTask:
                 "book_params": kp,
                 "backpack_pose": bag_pose,
                 "rest_local": rest,
-                "rigid_regions": rigid_regions,
+                "rigid_regions": draw["rigid_regions"],
                 "lead": lead,
             },
         )
 
-    # ------------------------------------------------------------ trajectories
-    def grasp_particles(self, instance: TaskInstance, keypoint_particle: int) -> np.ndarray:
-        """Particles robot A holds when it grasps the front panel (the pipeline's grasp_lift stage):
-        the demonstration's held patch over the book's final footprint (region ``lift_patch``)."""
-        return np.asarray(instance.regions["lift_patch"], np.int32)
+    # ------------------------------------------------------------------ agent
+    def agent_model(self, config: dict | None, percept, tool_cloud: np.ndarray, tool_pose: np.ndarray) -> TaskInstance:
+        """The agent's backpack and book: a backpack of the observed footprint (heading prior: the
+        opening faces +x; its depth from the observed height) registered to the deformable cloud, a
+        book of the observed tool's size."""
+        cfg = common.merge_config(DEFAULT_CONFIG, {k: v for k, v in (config or {}).items() if k in _AGENT_KEYS})
+        cloud = percept.clouds["deformable"]
+        box = perception.planar_box(cloud, prior_yaw=0.0)
+        radius = cfg["physics"]["particle_radius"]
+        depth = float(np.clip(box.top - radius, 0.01, 0.1))
+        bp = backpack_scene.BackpackParams(height=float(box.extent[0]), width=float(box.extent[1]), depth=depth)
+        lo, hi = perception.extent_box(tool_cloud)
+        kp = book_scene.BookParams(
+            height=float(hi[0] - lo[0]), width=float(hi[1] - lo[1]), thickness=float(hi[2] - lo[2])
+        )
+        rigid = book_scene.make_book(kp)
+        c, s = np.cos(box.yaw), np.sin(box.yaw)
+        bottom = box.centre - 0.5 * box.extent[0] * np.array([c, s])
+        draw = {
+            "backpack_params": bp, "book_params": kp, "rigid": rigid,
+            "rigid_regions": book_scene.book_regions(kp, rigid.surface_points), "cloth": None,
+            "backpack_pose": common.pose([bottom[0], bottom[1], 0.0], common.yaw_quat(box.yaw)),
+            "book_pose": np.asarray(tool_pose, np.float64),
+        }  # fmt: skip
+        model = self.assemble(cfg, draw, seed=-1)
+        fitted = perception.fit_cloth(model.scene.cloth, model.scene.cloth.vertices, cloud)
+        return dataclasses.replace(model, scene=dataclasses.replace(model.scene, initial_particle_q=fitted))
 
-    def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
-        """Robot A's grasp targets ``(num_frames + 1, G, 4)`` of the pipeline's lift stage: the held
-        particles move up by ``height`` [m] (default ``config.lift_height``) and by
-        ``config.lift_pull`` towards the bottom, smoothly, held throughout (the demonstration's lift)."""
-        cfg = instance.extras["config"]
-        height = cfg["lift_height"] if height is None else height
-        return common.lift_targets(instance, num_frames, height, cfg["lift_pull"], instance.extras["backpack_pose"][3:])
+    # ------------------------------------------------------------ trajectories
+    def grasp_particles(self, model: TaskInstance, keypoint_particle: int, count: int) -> np.ndarray:
+        """Particles robot A holds when it grasps the front panel (the plan's grasp_lift stage): the
+        demonstration's held patch over the book's final footprint (region ``lift_patch`` of the model)."""
+        return np.asarray(model.regions["lift_patch"], np.int32)
+
+    def lift_offset(self, model: TaskInstance, height: float) -> np.ndarray:
+        """The lift moves the held patch up by ``height`` [m] and by ``config.lift_pull`` towards the
+        bottom (the demonstration's lift)."""
+        pull = model.extras["config"]["lift_pull"]
+        return common.quat_rotate_np(model.extras["backpack_pose"][3:], np.array([-pull, 0.0, float(height)]))
 
     def rigid_primitive(
         self, instance: TaskInstance, operation: str, start_pose: np.ndarray, params: dict | None = None
@@ -235,6 +282,7 @@ class BookTask:
         assert poses.shape[0] == targets.shape[0], (poses.shape, targets.shape)
         return poses.astype(np.float32), targets
 
+    @world_only
     def demonstrate(self, instance: TaskInstance, backend) -> Demonstration:
         """Scripted expert (see module doc); returns the final relative pose T_rd and the success report."""
         import jax.numpy as jnp
@@ -265,6 +313,7 @@ class BookTask:
         rest = instance.extras["rest_local"]
         return common.fit_frame(rest[anchor], np.asarray(particle_q, np.float64)[anchor]).astype(np.float32)
 
+    @world_only
     def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
         """Book inside the backpack and aligned (see module doc); a pure function of the final state."""
         cfg = instance.extras["config"]["success"]

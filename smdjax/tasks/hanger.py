@@ -24,14 +24,18 @@ plane; the neck is centred (``|y| <= success.max_neck_offset``) and at most
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
+from .. import perception
+from ..boundary import world_only
 from ..scenes import hanger as hanger_scene
 from ..scenes import shirt as shirt_scene
 from ..scenes.primitives import quat_about, quat_mul, transform_points_np
 from ..sim.base import ClothSpec, SceneSpec
 from . import common, register
-from .base import Demonstration, SuccessReport, TaskInstance
+from .base import Demonstration, SuccessReport, Task, TaskInstance
 
 # The shirt frame is fitted to the back layer's vertices below this template u (the hem half).
 FRAME_ANCHOR_U = 0.6
@@ -76,38 +80,90 @@ DEFAULT_CONFIG = {
 }
 
 
-@register("hanger")
-class HangerTask:
-    name = "hanger"
+# Options of the task config the agent may read: its skills and its model's resolution, never the
+# instance's draw (shape ranges, placements, user meshes).
+_AGENT_KEYS = ("cell_size", "rod_position", "neck_depth", "insert_clearance", "entry_gap", "lift_height",
+               "hover_fraction", "lift_pull", "band_half_width_margin", "band_depth_margin", "frames",
+               "physics")  # fmt: skip
 
-    def default_config(self) -> dict:
-        return common.merge_config(DEFAULT_CONFIG, None)
+
+def fit_hanger_params(tool_cloud: np.ndarray) -> hanger_scene.HangerParams:
+    """A hanger's shape from its observed points in its frame ``(N, 3)`` [m] (neck at the origin, hook
+    along +x, arms to ``y = -+width/2`` at ``x = -drop``, thickness along z); the hook's shape nominal."""
+    lo, hi = perception.extent_box(tool_cloud)
+    nominal = hanger_scene.HangerParams()
+    radius = float(np.clip(0.5 * (hi[2] - lo[2]), 0.002, 0.012))
+    return dataclasses.replace(
+        nominal, width=float(hi[1] - lo[1] - 2 * radius), drop=float(max(-lo[0] - radius, 0.01)), radius=radius
+    )
+
+
+def _shirt_params_from_footprint(cloud: np.ndarray, box) -> shirt_scene.ShirtParams:
+    """A shirt's shape from its observed cloud and footprint box: length along the box's x, the body
+    width from the lower half (no sleeves there), the sleeves from the rest of the width; sleeve
+    width and neck width nominal, scaled with the length."""
+    nominal = shirt_scene.ShirtParams()
+    pose = box.pose()
+    local = perception.transform(common.inverse(pose), cloud)
+    length = float(box.extent[0])
+    lower = local[local[:, 0] < 0.0]  # the hem half (box centre at mid-length)
+    body = float(np.ptp(np.quantile(lower[:, 1], [0.01, 0.99]))) if lower.shape[0] > 20 else nominal.body_width
+    sleeve = max(0.5 * (float(box.extent[1]) - body), 0.02)
+    scale = length / nominal.length
+    return dataclasses.replace(
+        nominal, length=length, body_width=body, sleeve_length=sleeve,
+        sleeve_width=nominal.sleeve_width * scale, neck_width=nominal.neck_width * scale,
+    )  # fmt: skip
+
+
+@register("hanger")
+class HangerTask(Task):
+    name = "hanger"
+    DEFAULT_CONFIG = DEFAULT_CONFIG
 
     # ------------------------------------------------------------------ scene
+    @world_only
     def build(self, config: dict | None, seed: int | None = None) -> TaskInstance:
         """Sample a shirt, a hanger and their poses from ``config`` (``seed`` overrides ``config.seed``)."""
         cfg = common.merge_config(DEFAULT_CONFIG, config)
         seed = int(cfg["seed"] if seed is None else seed)
+        return self.assemble(cfg, self.sample(cfg, seed), seed)
+
+    @world_only
+    def sample(self, cfg: dict, seed: int) -> dict:
+        """The instance's random draw: ``shirt_params``, ``hanger_params``, ``rigid`` (RigidSpec),
+        ``rigid_regions``, ``cloth`` (a user ClothMesh or None), ``shirt_pose (7,)``, ``hanger_pose (7,)``."""
         rng = np.random.default_rng(seed)
-        phys = cfg["physics"]
         sp = shirt_scene.sample_shirt_params(rng, cfg["shirt_ranges"])
         hp = hanger_scene.sample_hanger_params(rng, cfg["hanger_ranges"])
         user_rigid, user_cloth = common.user_meshes(cfg, seed)
-        mesh = user_cloth or shirt_scene.make_shirt(sp, spacing=cfg["cell_size"])
         rigid = user_rigid or hanger_scene.make_hanger(hp, seed=seed)
         rigid_regions = (
             common.generic_rigid_regions(rigid.surface_points)
             if user_rigid
             else hanger_scene.hanger_regions(hp, rigid.surface_points)
         )
-        common.require_regions(
-            self.name, mesh, ["front", "back", "seams", "collar_back", "shoulder_left", "shoulder_right"]
-        )
-
         yaw = np.deg2rad(rng.uniform(*cfg["shirt_yaw_range_deg"]))
         offset = rng.uniform(-1.0, 1.0, 2) * cfg["shirt_offset_range"]
         # Shirt frame: centred on the table (collar towards +x).
         shirt_pose = common.pose([offset[0] - 0.5 * sp.length, offset[1], 0.0], common.yaw_quat(yaw))
+        rod = transform_points_np(shirt_pose, np.array([[sp.length, 0.0, 0.0]]) + np.asarray(cfg["rod_position"]))[0]
+        # Hanging: hook up (body x -> world z), plane facing the shirt (body z -> shirt -x).
+        hang = quat_mul(shirt_pose[3:], quat_about([0, 1, 0], -np.pi / 2))
+        return {
+            "shirt_params": sp, "hanger_params": hp, "rigid": rigid, "rigid_regions": rigid_regions,
+            "cloth": user_cloth, "shirt_pose": shirt_pose, "hanger_pose": common.pose(rod, hang),
+        }  # fmt: skip
+
+    def assemble(self, cfg: dict, draw: dict, seed: int) -> TaskInstance:
+        """The instance of ``draw`` (see :meth:`sample`) at the physics of ``cfg``."""
+        phys = cfg["physics"]
+        sp, hp = draw["shirt_params"], draw["hanger_params"]
+        mesh = draw.get("cloth") or shirt_scene.make_shirt(sp, spacing=cfg["cell_size"])
+        common.require_regions(
+            self.name, mesh, ["front", "back", "seams", "collar_back", "shoulder_left", "shoulder_right"]
+        )
+        shirt_pose = np.asarray(draw["shirt_pose"], np.float64)
         rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
         vertices = transform_points_np(shirt_pose, rest)
 
@@ -123,11 +179,6 @@ class HangerTask:
         left = np.sort(band[y[band] < 0])
         grasp = np.concatenate([right, left]).astype(np.int32)
 
-        rod = transform_points_np(shirt_pose, np.array([[sp.length, 0.0, 0.0]]) + np.asarray(cfg["rod_position"]))[0]
-        # Hanging: hook up (body x -> world z), plane facing the shirt (body z -> shirt -x).
-        hang = quat_mul(shirt_pose[3:], quat_about([0, 1, 0], -np.pi / 2))
-        rigid_initial = common.pose(rod, hang)
-
         cloth = ClothSpec(
             vertices=vertices,
             faces=mesh.faces,
@@ -137,7 +188,7 @@ class HangerTask:
         )
         scene = SceneSpec(
             cloth=cloth,
-            rigid=rigid,
+            rigid=draw["rigid"],
             grasp_indices=grasp,
             frame_dt=phys["frame_dt"],
             substeps=int(phys["substeps"]),
@@ -157,7 +208,7 @@ class HangerTask:
             deformable_skeleton=mesh.skeleton,
             deformable_template=mesh.template,
             regions=regions,
-            rigid_initial_pose=rigid_initial.astype(np.float32),
+            rigid_initial_pose=np.asarray(draw["hanger_pose"], np.float32),
             stages=common.load_stages(self.name),
             extras={
                 "config": cfg,
@@ -165,25 +216,45 @@ class HangerTask:
                 "hanger_params": hp,
                 "shirt_pose": shirt_pose,
                 "rest_local": rest,
-                "rigid_regions": rigid_regions,
+                "rigid_regions": draw["rigid_regions"],
                 "grasp_sides": {"right": np.arange(right.size), "left": right.size + np.arange(left.size)},
             },
         )
 
-    # ------------------------------------------------------------ trajectories
-    def grasp_particles(self, instance: TaskInstance, keypoint_particle: int) -> np.ndarray:
-        """Particles the lifting robot holds when it grasps the collar (the pipeline's grasp_lift
-        stage): the demonstration's held band, the front layer's collar and shoulder band over the
-        hanger's final footprint on both sides (``lift_right`` and ``lift_left``)."""
-        return np.concatenate([instance.regions["lift_right"], instance.regions["lift_left"]]).astype(np.int32)
+    # ------------------------------------------------------------------ agent
+    def agent_model(self, config: dict | None, percept, tool_cloud: np.ndarray, tool_pose: np.ndarray) -> TaskInstance:
+        """The agent's shirt and hanger: a shirt of the observed footprint (heading prior: the collar
+        faces +x) registered to the deformable cloud, a hanger of the observed tool's size."""
+        cfg = common.merge_config(DEFAULT_CONFIG, {k: v for k, v in (config or {}).items() if k in _AGENT_KEYS})
+        cloud = percept.clouds["deformable"]
+        box = perception.planar_box(cloud, prior_yaw=0.0)
+        sp = _shirt_params_from_footprint(cloud, box)
+        hp = fit_hanger_params(tool_cloud)
+        rigid = hanger_scene.make_hanger(hp)
+        c, s = np.cos(box.yaw), np.sin(box.yaw)
+        hem = box.centre - 0.5 * box.extent[0] * np.array([c, s])
+        draw = {
+            "shirt_params": sp, "hanger_params": hp, "rigid": rigid,
+            "rigid_regions": hanger_scene.hanger_regions(hp, rigid.surface_points), "cloth": None,
+            "shirt_pose": common.pose([hem[0], hem[1], 0.0], common.yaw_quat(box.yaw)),
+            "hanger_pose": np.asarray(tool_pose, np.float64),
+        }  # fmt: skip
+        model = self.assemble(cfg, draw, seed=-1)
+        fitted = perception.fit_cloth(model.scene.cloth, model.scene.cloth.vertices, cloud)
+        return dataclasses.replace(model, scene=dataclasses.replace(model.scene, initial_particle_q=fitted))
 
-    def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
-        """Grasp targets ``(num_frames + 1, G, 4)`` of the pipeline's lift stage: the held particles
-        move up by ``height`` [m] (default ``config.lift_height``) and by ``-config.lift_pull``
-        along the shirt's hem-to-collar axis, smoothly, held throughout (the demonstration's lift)."""
-        cfg = instance.extras["config"]
-        height = cfg["lift_height"] if height is None else height
-        return common.lift_targets(instance, num_frames, height, cfg["lift_pull"], instance.extras["shirt_pose"][3:])
+    # ------------------------------------------------------------ trajectories
+    def grasp_particles(self, model: TaskInstance, keypoint_particle: int, count: int) -> np.ndarray:
+        """Particles the lifting robot holds when it grasps the collar (the plan's grasp_lift stage):
+        the demonstration's held band, the front layer's collar and shoulder band over the hanger's
+        final footprint on both sides (``lift_right`` and ``lift_left`` of the agent's model)."""
+        return np.concatenate([model.regions["lift_right"], model.regions["lift_left"]]).astype(np.int32)
+
+    def lift_offset(self, model: TaskInstance, height: float) -> np.ndarray:
+        """The lift moves the held band up by ``height`` [m] and by ``-config.lift_pull`` along the
+        shirt's hem-to-collar axis (the demonstration's lift)."""
+        pull = model.extras["config"]["lift_pull"]
+        return common.quat_rotate_np(model.extras["shirt_pose"][3:], np.array([-pull, 0.0, float(height)]))
 
     def demo_final_pose(self, instance: TaskInstance) -> np.ndarray:
         """Hanger pose at the end of the scripted insertion (flat, centred, neck under the collar)."""
@@ -266,6 +337,7 @@ class HangerTask:
         assert poses.shape[0] == targets.shape[0], (poses.shape, targets.shape)
         return poses.astype(np.float32), targets
 
+    @world_only
     def demonstrate(self, instance: TaskInstance, backend) -> Demonstration:
         """Scripted expert (see module doc); returns the final relative pose T_rd and the success report."""
         import jax.numpy as jnp
@@ -297,6 +369,7 @@ class HangerTask:
         rest = instance.extras["rest_local"]
         return common.fit_frame(rest[back], np.asarray(particle_q, np.float64)[back]).astype(np.float32)
 
+    @world_only
     def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
         """Hanger inside the shirt and aligned (see module doc); a pure function of the final state."""
         cfg = instance.extras["config"]["success"]

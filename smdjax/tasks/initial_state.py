@@ -23,6 +23,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
+from ..boundary import world_only
 from ..sim.base import SimState
 from .common import merge_config
 
@@ -56,6 +57,7 @@ def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
+@world_only
 def apply_initial_deformation(instance, backend, task_config: dict | None = None):
     """Return ``instance`` with a settled random deformation as its scene's initial state.
 

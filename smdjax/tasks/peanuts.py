@@ -21,14 +21,18 @@ and cloth-cloth).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
+from .. import perception
+from ..boundary import world_only
 from ..scenes import scoop as scoop_scene
 from ..scenes.cloth import make_pocket
 from ..scenes.primitives import quat_about, quat_mul, transform_points_np
 from ..sim.base import ClothSpec, SceneSpec
 from . import common, register
-from .base import Demonstration, SuccessReport, TaskInstance
+from .base import Demonstration, SuccessReport, Task, TaskInstance
 
 # The bag frame is fitted to bottom-layer vertices with template u below this (away from the
 # lifted opening).
@@ -75,15 +79,15 @@ DEFAULT_CONFIG = {
 }
 
 
-def _opening_grasp(mesh, count: int) -> np.ndarray:
+def _opening_grasp(regions: dict, template: np.ndarray, count: int) -> np.ndarray:
     """Indices ``(count,)`` of the opening's top-edge particles robot A holds in the demonstration:
-    ``count`` consecutive ones at the middle of the edge."""
-    opening = np.asarray(mesh.regions["opening_top"])
+    ``count`` consecutive ones at the middle of the edge (``regions``, ``template`` of the bag's mesh)."""
+    opening = np.asarray(regions["opening_top"])
     count = int(count)
     if not 1 <= count <= len(opening):
         raise ValueError(f"peanuts: grasp_count must be in [1, {len(opening)}] (the opening's top edge), got {count}")
     # order along the edge by template v (0..1 across the width)
-    ordered = opening[np.argsort(mesh.template[opening, 1], kind="stable")]
+    ordered = opening[np.argsort(np.asarray(template)[opening, 1], kind="stable")]
     centre = 0.5 * (len(ordered) - 1)
     start = int(np.clip(round(centre - 0.5 * (count - 1)), 0, len(ordered) - count))
     return np.asarray(ordered[start : start + count], np.int32)
@@ -109,48 +113,87 @@ def _layer_faces(instance: TaskInstance) -> tuple[np.ndarray, np.ndarray]:
     return faces[is_top], faces[~is_top & np.all(in_bottom[faces], axis=1)]
 
 
-@register("peanuts")
-class PeanutsTask:
-    name = "peanuts"
+# Options of the task config the agent may read: its skills, its model's resolution and the family's
+# constants (the peanuts' size and mass), never the instance's draw (ranges, placements, user meshes).
+_AGENT_KEYS = ("peanut_radius", "peanut_mass", "cell_size", "sweep_past", "sweep_floor_height", "tilt_back_deg",
+               "pour_tilt_deg", "pour_depth", "pour_height", "lift_height", "lift_pull", "grasp_count", "frames",
+               "physics")  # fmt: skip
 
-    def default_config(self) -> dict:
-        return common.merge_config(DEFAULT_CONFIG, None)
+
+def fit_scoop_params(tool_cloud: np.ndarray) -> scoop_scene.ScoopParams:
+    """A scoop's tray from its observed points in its frame ``(N, 3)`` [m] (back wall at x = 0, lip at
+    x = length, floor at z = 0): length, width and wall height from the tray's points; the handle nominal."""
+    tray = np.asarray(tool_cloud)[np.asarray(tool_cloud)[:, 0] > 0.0]
+    lo, hi = perception.extent_box(tray if tray.shape[0] >= 20 else tool_cloud)
+    t = scoop_scene.PLATE_THICKNESS
+    nominal = scoop_scene.ScoopParams()
+    return dataclasses.replace(
+        nominal, length=float(hi[0]), width=float(max(hi[1] - lo[1] - 2 * t, 0.03)),
+        wall_height=float(np.clip(hi[2], 0.01, 0.08)),
+    )  # fmt: skip
+
+
+@register("peanuts")
+class PeanutsTask(Task):
+    name = "peanuts"
+    DEFAULT_CONFIG = DEFAULT_CONFIG
+    # the peanuts are about one pixel each in the default views: a closer, finer view of the pile
+    extra_camera_views = {
+        "pile": {"position": [0.03, -0.45, 0.40], "target": [0.03, 0.0, 0.0], "width": 192, "height": 144}
+    }
 
     # ------------------------------------------------------------------ scene
+    @world_only
     def build(self, config: dict | None, seed: int | None = None) -> TaskInstance:
         """Sample a bag, a scoop and a peanut pile (``seed`` overrides ``config.seed``)."""
         cfg = common.merge_config(DEFAULT_CONFIG, config)
         seed = int(cfg["seed"] if seed is None else seed)
+        return self.assemble(cfg, self.sample(cfg, seed), seed)
+
+    @world_only
+    def sample(self, cfg: dict, seed: int) -> dict:
+        """The instance's random draw: ``bag_size`` {length, width} [m], ``scoop_params``, ``rigid``,
+        ``rigid_regions``, ``cloth`` (a user ClothMesh or None), ``bag_pose (7,)``, ``pile_center (2,)``
+        (bag frame), ``peanuts (L, 3)`` [m] world, ``scoop_start_x`` [m] (bag frame), ``scoop_pose (7,)``."""
         rng = np.random.default_rng(seed)
-        phys = cfg["physics"]
         size = common.sample_ranges(rng, cfg["bag_ranges"], ["length", "width"])
         sp = scoop_scene.sample_scoop_params(rng, cfg["scoop_ranges"])
         count = int(rng.integers(cfg["peanut_count"][0], cfg["peanut_count"][1] + 1))
         user_rigid, user_cloth = common.user_meshes(cfg, seed)
-        cells_x = max(4, int(round(size["length"] / cfg["cell_size"])))
-        cells_y = max(4, int(round(size["width"] / cfg["cell_size"])))
-        mesh = user_cloth or make_pocket(size["length"], size["width"], cells_x, cells_y, skeleton_shape=(5, 4))
         rigid = user_rigid or scoop_scene.make_scoop(sp, seed=seed)
         rigid_regions = (
             common.generic_rigid_regions(rigid.surface_points)
             if user_rigid
             else scoop_scene.scoop_regions(sp, rigid.surface_points)
         )
-        common.require_regions(self.name, mesh, ["opening_top", "top", "bottom"])
-
         yaw = np.deg2rad(rng.uniform(*cfg["bag_yaw_range_deg"]))
         offset = rng.uniform(-1.0, 1.0, 2) * cfg["bag_offset_range"]
         bag_pose = common.pose([offset[0] - 0.45, offset[1], 0.0], common.yaw_quat(yaw))
-        rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
-        vertices = transform_points_np(bag_pose, rest)
-
         pile_local = np.array([size["length"] + cfg["pile_gap"], rng.uniform(-1, 1) * cfg["pile_offset_range"]])
         pile_local_pts = scoop_scene.peanut_pile(rng, count, tuple(pile_local), cfg["peanut_radius"])
-        pile = transform_points_np(bag_pose, pile_local_pts)
         pile_extent = float(np.max(np.abs(pile_local_pts[:, 0] - pile_local[0]))) + cfg["peanut_radius"]
+        # Scoop: lip towards the bag (scoop +x = bag -x), floor on the table, beyond the pile.
+        start_x = pile_local[0] + pile_extent + cfg["scoop_start_gap"] + sp.length
+        floor_z = scoop_scene.PLATE_THICKNESS + 1e-3
+        scoop_local = common.pose([start_x, pile_local[1], floor_z], common.yaw_quat(np.pi))
+        return {
+            "bag_size": size, "scoop_params": sp, "rigid": rigid, "rigid_regions": rigid_regions, "cloth": user_cloth,
+            "bag_pose": bag_pose, "pile_center": pile_local, "peanuts": transform_points_np(bag_pose, pile_local_pts),
+            "scoop_start_x": start_x, "scoop_pose": common.compose(bag_pose, scoop_local),
+        }  # fmt: skip
 
-        grasp = _opening_grasp(mesh, cfg["grasp_count"])
-
+    def assemble(self, cfg: dict, draw: dict, seed: int) -> TaskInstance:
+        """The instance of ``draw`` (see :meth:`sample`) at the physics of ``cfg``."""
+        phys = cfg["physics"]
+        size, sp = draw["bag_size"], draw["scoop_params"]
+        cells_x = max(4, int(round(size["length"] / cfg["cell_size"])))
+        cells_y = max(4, int(round(size["width"] / cfg["cell_size"])))
+        mesh = draw.get("cloth") or make_pocket(size["length"], size["width"], cells_x, cells_y, skeleton_shape=(5, 4))
+        common.require_regions(self.name, mesh, ["opening_top", "top", "bottom"])
+        bag_pose = np.asarray(draw["bag_pose"], np.float64)
+        rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
+        vertices = transform_points_np(bag_pose, rest)
+        grasp = _opening_grasp(mesh.regions, mesh.template, cfg["grasp_count"])
         cloth = ClothSpec(
             vertices=vertices,
             faces=mesh.faces,
@@ -160,35 +203,34 @@ class PeanutsTask:
         )
         scene = SceneSpec(
             cloth=cloth,
-            rigid=rigid,
+            rigid=draw["rigid"],
             grasp_indices=grasp,
             frame_dt=phys["frame_dt"],
             substeps=int(phys["substeps"]),
             contact_stiffness=phys["contact_stiffness"],
             contact_damping=phys["contact_damping"],
             friction=phys["friction"],
-            loose_particles=pile,
+            loose_particles=np.asarray(draw["peanuts"], np.float64).reshape(-1, 3),
             loose_radius=cfg["peanut_radius"],
             loose_mass=cfg["peanut_mass"],
         )
         regions = dict(mesh.regions)
         bottom = mesh.regions["bottom"]
         regions["frame_anchor"] = bottom[mesh.template[bottom, 0] < FRAME_ANCHOR_U].astype(np.int32)
-        # Scoop: lip towards the bag (scoop +x = bag -x), floor on the table, beyond the pile.
-        start_x = pile_local[0] + pile_extent + cfg["scoop_start_gap"] + sp.length
-        extras_start_x = start_x
-        floor_z = scoop_scene.PLATE_THICKNESS + 1e-3
-        scoop_local = common.pose([start_x, pile_local[1], floor_z], common.yaw_quat(np.pi))
-        scoop_initial = common.compose(bag_pose, scoop_local)
         return TaskInstance(
             name=self.name,
             seed=seed,
-            params={"bag": size, "scoop": sp.__dict__, "peanut_count": count, "bag_pose": bag_pose.tolist()},
+            params={
+                "bag": size,
+                "scoop": sp.__dict__,
+                "peanut_count": int(scene.loose_particles.shape[0]),
+                "bag_pose": bag_pose.tolist(),
+            },  # fmt: skip
             scene=scene,
             deformable_skeleton=mesh.skeleton,
             deformable_template=mesh.template,
             regions=regions,
-            rigid_initial_pose=scoop_initial.astype(np.float32),
+            rigid_initial_pose=np.asarray(draw["scoop_pose"], np.float32),
             stages=common.load_stages(self.name),
             extras={
                 "config": cfg,
@@ -196,20 +238,51 @@ class PeanutsTask:
                 "scoop_params": sp,
                 "bag_pose": bag_pose,
                 "rest_local": rest,
-                "rigid_regions": rigid_regions,
-                "pile_center": pile_local,
-                "scoop_start_x": extras_start_x,
+                "rigid_regions": draw["rigid_regions"],
+                "pile_center": np.asarray(draw["pile_center"], np.float64),
+                "scoop_start_x": float(draw["scoop_start_x"]),
             },
         )
 
+    # ------------------------------------------------------------------ agent
+    def agent_model(self, config: dict | None, percept, tool_cloud: np.ndarray, tool_pose: np.ndarray) -> TaskInstance:
+        """The agent's bag, scoop and peanuts: a pocket of the observed footprint (heading prior: the
+        opening faces +x) registered to the deformable cloud, a scoop of the observed tool's size, and
+        one peanut per sphere found in the loose cloud (:func:`smdjax.perception.sphere_centres`)."""
+        cfg = common.merge_config(DEFAULT_CONFIG, {k: v for k, v in (config or {}).items() if k in _AGENT_KEYS})
+        cloud = percept.clouds["deformable"]
+        box = perception.planar_box(cloud, prior_yaw=0.0)
+        c, s = np.cos(box.yaw), np.sin(box.yaw)
+        closed = box.centre - 0.5 * box.extent[0] * np.array([c, s])
+        bag_pose = common.pose([closed[0], closed[1], 0.0], common.yaw_quat(box.yaw))
+        peanuts = perception.sphere_centres(percept.clouds["loose"], cfg["peanut_radius"])
+        if peanuts.shape[0] == 0:
+            raise perception.PerceptionError("peanuts: no peanut found in the loose cloud")
+        local = transform_points_np(common.inverse(bag_pose), peanuts)
+        sp = fit_scoop_params(tool_cloud)
+        rigid = scoop_scene.make_scoop(sp)
+        scoop_local = transform_points_np(common.inverse(bag_pose), np.asarray(tool_pose, np.float64)[None, :3])[0]
+        draw = {
+            "bag_size": {"length": float(box.extent[0]), "width": float(box.extent[1])}, "scoop_params": sp,
+            "rigid": rigid, "rigid_regions": scoop_scene.scoop_regions(sp, rigid.surface_points), "cloth": None,
+            "bag_pose": bag_pose, "pile_center": local[:, :2].mean(axis=0), "peanuts": peanuts,
+            "scoop_start_x": float(scoop_local[0]), "scoop_pose": np.asarray(tool_pose, np.float64),
+        }  # fmt: skip
+        model = self.assemble(cfg, draw, seed=-1)
+        n = model.scene.cloth.num_particles
+        fitted = perception.fit_cloth(model.scene.cloth, model.scene.cloth.vertices, cloud)
+        q = np.concatenate([fitted, model.scene.rest_positions()[n:]]).astype(np.float32)
+        return dataclasses.replace(model, scene=dataclasses.replace(model.scene, initial_particle_q=q))
+
     # ------------------------------------------------------------ trajectories
-    def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
-        """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift by ``height`` [m] (default
-        ``config.lift_height``) and ``config.lift_pull`` [m] towards the closed end (0: straight up),
-        smoothly, held throughout, as in the demonstration; used by the pipeline's auxiliary lift stages."""
-        cfg = instance.extras["config"]
-        height = cfg["lift_height"] if height is None else height
-        return common.lift_targets(instance, num_frames, height, cfg["lift_pull"], instance.extras["bag_pose"][3:])
+    def lift_offset(self, model: TaskInstance, height: float) -> np.ndarray:
+        """The lift moves the held edge up by ``height`` [m] and ``config.lift_pull`` towards the closed
+        end (the demonstration's lift)."""
+        return self._lift(model, height)
+
+    def grasp_particles(self, model: TaskInstance, keypoint_particle: int, count: int) -> np.ndarray:
+        """The ``grasp_count`` top-edge particles at the middle of the model's opening (the demonstration's hold)."""
+        return _opening_grasp(model.regions, model.deformable_template, model.extras["config"]["grasp_count"])
 
     def _lift(self, instance: TaskInstance, height: float) -> np.ndarray:
         """World offset ``(3,)`` [m] of robot A's held particles: ``height`` up and ``config.lift_pull``
@@ -304,6 +377,7 @@ class PeanutsTask:
             np.float32
         )
 
+    @world_only
     def demonstrate(self, instance: TaskInstance, backend) -> Demonstration:
         """Scripted expert (see module doc); returns the final relative pose T_rd and the success report."""
         import jax.numpy as jnp
@@ -334,6 +408,7 @@ class PeanutsTask:
         rest = instance.extras["rest_local"]
         return common.fit_frame(rest[anchor], np.asarray(particle_q, np.float64)[anchor]).astype(np.float32)
 
+    @world_only
     def success(
         self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray | None = None
     ) -> SuccessReport:

@@ -10,17 +10,18 @@ bag and geometrically aligned with it; thresholds are in the task config (``succ
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 
 import jax.numpy as jnp
 import numpy as np
 
-from .. import geometry
+from .. import geometry, perception
+from ..boundary import world_only
 from ..scenes.cloth import make_pocket
-from ..scenes.racket import make_racket, racket_axis_points, sample_racket
+from ..scenes.racket import SUBTYPES, RacketParams, make_racket, racket_axis_points, sample_racket
 from ..sim.base import ClothSpec, SceneSpec
 from . import common, register
-from .base import Demonstration, SuccessReport, TaskInstance
+from .base import Demonstration, SuccessReport, Task, TaskInstance
 
 DEFAULT_CONFIG = {
     "seed": 0,
@@ -64,53 +65,98 @@ DEFAULT_CONFIG = {
 }
 
 
-@register("racket")
-class RacketTask:
-    name = "racket"
+# Options of the task config the agent may read: its skills and its model's resolution, never the
+# instance's draw (shape ranges, placements, user meshes).
+_AGENT_KEYS = ("cell_size", "bag_puff", "insert_height", "lift_height", "grasp_count", "lift_frames", "insert_frames",
+               "physics")  # fmt: skip
 
-    def default_config(self) -> dict:
-        return copy.deepcopy(DEFAULT_CONFIG)
+
+def _racket_extent(rigid, params) -> tuple[float, float, float]:
+    """``(length, width, tip x)`` [m] of a racket: from its parameters, or a user mesh's surface samples."""
+    if params is not None:
+        return params.total_length, params.head_width, float(racket_axis_points(params)[1][0])
+    surface = rigid.surface_points
+    return float(np.ptp(surface[:, 0])), float(np.ptp(surface[:, 1])), float(surface[:, 0].max())
+
+
+def fit_racket_params(tool_cloud: np.ndarray) -> RacketParams:
+    """The racket template that best explains a racket's observed points in its frame ``(N, 3)`` [m]:
+    each sub-type's mean racket scaled to the cloud's length (x) and head width (y); the one whose
+    surface is nearest to the cloud (mean distance) wins."""
+    lo, hi = perception.extent_box(tool_cloud)
+    best = None
+    for base in SUBTYPES.values():
+        s = (hi[0] - lo[0]) / base.total_length
+        aspect = (hi[1] - lo[1]) / max(base.head_width * s, 1e-6)
+        p = dataclasses.replace(
+            base, total_length=base.total_length * s, head_length=base.head_length * s,
+            head_width=base.head_width * s * aspect, handle_length=base.handle_length * s,
+        )  # fmt: skip
+        surface = make_racket(p, num_surface_points=300).surface_points
+        _, dist = perception.nearest_points(np.asarray(tool_cloud, np.float64), surface)
+        score = float(np.mean(dist))
+        if best is None or score < best[0]:
+            best = (score, p)
+    return best[1]
+
+
+@register("racket")
+class RacketTask(Task):
+    name = "racket"
+    tool_starts_in_hand = True
+    # the racket starts beyond the bag's opening, outside the default views: a third camera sees it
+    extra_camera_views = {"tool": {"position": [1.2, -1.0, 0.8], "target": [1.2, -0.1, 0.05]}}
+    DEFAULT_CONFIG = DEFAULT_CONFIG
 
     # ------------------------------------------------------------------ scene
+    @world_only
     def build(self, config: dict | None, seed: int | None = None) -> TaskInstance:
+        """Draw instance ``seed`` (overrides ``config.seed``): racket shape, bag size and placements."""
         cfg = common.merge_config(DEFAULT_CONFIG, config)
         seed = int(cfg["seed"] if seed is None else seed)
+        return self.assemble(cfg, self.sample(cfg, seed), seed)
+
+    @world_only
+    def sample(self, cfg: dict, seed: int) -> dict:
+        """The instance's random draw: ``racket_params``, ``rigid`` (its RigidSpec, or the user's), ``tip``
+        (x of the head tip [m], body frame), ``bag_length``, ``bag_width`` [m], ``bag_pose (7,)``,
+        ``racket_pose (7,)``, ``cloth`` (None or a user ClothMesh)."""
         rng = np.random.default_rng(seed)
-        phys = cfg["physics"]
         params = sample_racket(cfg["subtype"], rng, tuple(cfg["scale_range"]))
         user_rigid, user_cloth = common.user_meshes(cfg, seed)
-        if user_rigid is not None:
-            # user object: body frame with +x the insertion direction, origin at the grip
-            rigid = user_rigid
-            surface = rigid.surface_points
-            rigid_length, rigid_width = float(np.ptp(surface[:, 0])), float(np.ptp(surface[:, 1]))
-            tip = float(surface[:, 0].max())
-        else:
-            rigid = make_racket(params, seed=seed)
-            rigid_length, rigid_width = params.total_length, params.head_width
-            tip = float(racket_axis_points(params)[1][0])
-        length = rigid_length + cfg["bag_margin_length"]
-        width = rigid_width + cfg["bag_margin_width"]
-        cells_x = max(4, int(round(length / cfg["cell_size"])))
-        cells_y = max(4, int(round(width / cfg["cell_size"])))
-        mesh = user_cloth or make_pocket(
-            length, width, cells_x, cells_y, layer_gap=cfg["bag_puff"], skeleton_shape=(5, 4), padded=True
-        )
-
+        rigid = user_rigid if user_rigid is not None else make_racket(params, seed=seed)
+        length, width, tip = _racket_extent(rigid, None if user_rigid is not None else params)
+        bag_length = length + cfg["bag_margin_length"]
+        bag_width = width + cfg["bag_margin_width"]
         yaw = np.deg2rad(rng.uniform(*cfg["bag_yaw_range_deg"]))
         offset = rng.uniform(-1, 1, 2) * cfg["bag_offset_range"]
         bag_pose = np.concatenate([[offset[0], offset[1], 0.0], common.yaw_quat(yaw)])
-        rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
-        vertices = np.asarray(geometry.transform_points(jnp.asarray(bag_pose), jnp.asarray(rest)))
-
-        common.require_regions(self.name, mesh, ["opening_top", "opening_bottom", "closed_end", "bottom", "top"])
         # racket starts in front of the opening, head towards the bag (racket +x = bag -x)
         r_yaw = np.deg2rad(rng.uniform(*cfg["racket_yaw_range_deg"]))
         lateral = rng.uniform(-1, 1) * cfg["racket_offset_range"]
-        start_local = np.array([length + cfg["racket_start_gap"] + tip, lateral, cfg["start_height"]])
-        start_world = np.asarray(geometry.transform_points(jnp.asarray(bag_pose), jnp.asarray(start_local[None])))[0]
+        start_local = np.array([bag_length + cfg["racket_start_gap"] + tip, lateral, cfg["start_height"]])
+        start_world = common.transform_points_np(bag_pose, start_local[None])[0]
         racket_pose = np.concatenate([start_world, common.yaw_quat(yaw + np.pi + r_yaw)])
+        return {
+            "racket_params": params, "rigid": rigid, "tip": tip, "bag_length": bag_length, "bag_width": bag_width,
+            "bag_pose": bag_pose, "racket_pose": racket_pose, "cloth": user_cloth,
+        }  # fmt: skip
 
+    def assemble(self, cfg: dict, draw: dict, seed: int) -> TaskInstance:
+        """The instance of ``draw`` (see :meth:`sample`) at the physics of ``cfg``."""
+        phys = cfg["physics"]
+        length, width = float(draw["bag_length"]), float(draw["bag_width"])
+        cells_x = max(4, int(round(length / cfg["cell_size"])))
+        cells_y = max(4, int(round(width / cfg["cell_size"])))
+        mesh = draw.get("cloth") or make_pocket(
+            length, width, cells_x, cells_y, layer_gap=cfg["bag_puff"], skeleton_shape=(5, 4), padded=True
+        )
+        common.require_regions(self.name, mesh, ["opening_top", "opening_bottom", "closed_end", "bottom", "top"])
+        bag_pose = np.asarray(draw["bag_pose"], np.float64)
+        rest = mesh.vertices + np.array([0.0, 0.0, phys["particle_radius"] + 1e-4])
+        vertices = common.transform_points_np(bag_pose, rest)
+        rigid = draw["rigid"]
+        params, tip = draw["racket_params"], float(draw["tip"])
         opening = mesh.regions["opening_top"]
         mid = len(opening) // 2
         k = int(cfg["grasp_count"])
@@ -138,7 +184,7 @@ class RacketTask:
             name=self.name,
             seed=seed,
             params={
-                "racket": params.__dict__,
+                "racket": params.__dict__ if params is not None else None,
                 "bag_length": length,
                 "bag_width": width,
                 "bag_pose": bag_pose.tolist(),
@@ -147,17 +193,39 @@ class RacketTask:
             deformable_skeleton=mesh.skeleton,
             deformable_template=mesh.template,
             regions=mesh.regions,
-            rigid_initial_pose=racket_pose.astype(np.float32),
+            rigid_initial_pose=np.asarray(draw["racket_pose"], np.float32),
             stages=common.load_stages(self.name),
             extras={"config": cfg, "racket_params": params, "bag_pose": bag_pose, "tip": tip},
         )
 
+    # ------------------------------------------------------------------ agent
+    def agent_model(self, config: dict | None, percept, tool_cloud: np.ndarray, tool_pose: np.ndarray) -> TaskInstance:
+        """The agent's racket and bag: the racket template closest to the tool's observed cloud
+        (:func:`fit_racket_params`), a pocket of the observed footprint's size at its observed pose
+        (heading prior: the opening faces +x), registered to the deformable cloud."""
+        cfg = common.merge_config(DEFAULT_CONFIG, {k: v for k, v in (config or {}).items() if k in _AGENT_KEYS})
+        params = fit_racket_params(tool_cloud)
+        box = perception.planar_box(percept.clouds["deformable"], prior_yaw=0.0)
+        c, s = np.cos(box.yaw), np.sin(box.yaw)
+        closed_end = box.centre - 0.5 * box.extent[0] * np.array([c, s])
+        draw = {
+            "racket_params": params,
+            "rigid": make_racket(params),
+            "tip": _racket_extent(None, params)[2],
+            "bag_length": float(box.extent[0]),
+            "bag_width": float(box.extent[1]),
+            "bag_pose": np.concatenate([[closed_end[0], closed_end[1], 0.0], common.yaw_quat(box.yaw)]),
+            "racket_pose": np.asarray(tool_pose, np.float64),
+        }
+        model = self.assemble(cfg, draw, seed=-1)
+        fitted = perception.fit_cloth(model.scene.cloth, model.scene.cloth.vertices, percept.clouds["deformable"])
+        return dataclasses.replace(model, scene=dataclasses.replace(model.scene, initial_particle_q=fitted))
+
     # ------------------------------------------------------------ trajectories
-    def lift_targets(self, instance: TaskInstance, num_frames: int, height: float | None = None) -> np.ndarray:
-        """Robot A's grasp targets ``(num_frames + 1, G, 4)``: lift the opening straight up."""
-        cfg = instance.extras["config"]
-        height = cfg["lift_height"] if height is None else height
-        start = instance.scene.cloth.vertices[instance.scene.grasp_indices]
+    def _demo_lift(self, instance: TaskInstance, num_frames: int) -> np.ndarray:
+        """The demonstration's grasp targets ``(num_frames + 1, G, 4)``: lift the opening straight up."""
+        height = instance.extras["config"]["lift_height"]
+        start = instance.scene.initial_positions()[instance.scene.grasp_indices]
         s = np.linspace(0.0, 1.0, num_frames + 1)
         s = 0.5 - 0.5 * np.cos(np.pi * s)  # smooth start and stop
         xyz = start[None] + s[:, None, None] * np.array([0.0, 0.0, height])
@@ -194,12 +262,13 @@ class RacketTask:
         second = geometry.pose_interpolate(entry[None], end[None], s2)
         return np.asarray(jnp.concatenate([start[None], first, second]), np.float32)
 
+    @world_only
     def demonstrate(self, instance: TaskInstance, backend) -> Demonstration:
         """Scripted expert: lift the opening, then insert the racket; returns the final relative pose."""
         cfg = instance.extras["config"]
         lift_f, insert_f = int(cfg["lift_frames"]), int(cfg["insert_frames"])
         total = lift_f + insert_f
-        lift = self.lift_targets(instance, lift_f)
+        lift = self._demo_lift(instance, lift_f)
         targets = np.concatenate([lift, self.hold_targets(lift[-1], insert_f)[1:]])
         poses = np.concatenate(
             [
@@ -242,6 +311,7 @@ class RacketTask:
         rot = np.stack([x, y, normal], axis=1)
         return np.concatenate([closed, common.matrix_to_quat_np(rot)]).astype(np.float32)
 
+    @world_only
     def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
         """Racket fully inside (surface samples between the layers, within the bag's outline) and aligned."""
         cfg = instance.extras["config"]["success"]
