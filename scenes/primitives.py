@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from smdjax.geometry_np import quat_from_axis_angle as quat_about  # noqa: F401  (task modules' name)
+from smdjax.geometry_np import quat_multiply as quat_mul  # noqa: F401  (task modules' name)
+from smdjax.geometry_np import quat_rotate as quat_rotate_np
+from smdjax.geometry_np import transform_points as transform_points_np  # noqa: F401  (task modules' name)
 from smdjax.sim.base import RigidSpec
 
 # Tessellation of a capsule's cross-section and of its hemispheres (camera mesh only).
@@ -18,41 +22,6 @@ CAPSULE_SEGMENTS = 12
 CAPSULE_RINGS = 3
 # Points closer than this inside another primitive [m] count as interior.
 INTERIOR_MARGIN = 1e-6
-
-
-def quat_rotate_np(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate ``v (..., 3)`` by one xyzw unit quaternion ``q (4,)``."""
-    q = np.asarray(q, np.float64)
-    u, w = q[:3], q[3]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
-def quat_about(axis, angle: float) -> np.ndarray:
-    """xyzw quaternion of a rotation of ``angle`` [rad] about ``axis (3,)``."""
-    axis = np.asarray(axis, np.float64)
-    axis = axis / np.linalg.norm(axis)
-    return np.concatenate([np.sin(0.5 * angle) * axis, [np.cos(0.5 * angle)]])
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a * b`` of xyzw quaternions (apply ``b`` first)."""
-    x1, y1, z1, w1 = a
-    x2, y2, z2, w2 = b
-    return np.array(
-        [
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        ]
-    )
-
-
-def transform_points_np(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """World points ``(N, 3)`` of body ``points`` under ``pose (7,)`` [px, py, pz, qx, qy, qz, qw]."""
-    pose = np.asarray(pose, np.float64)
-    return quat_rotate_np(pose[3:], np.asarray(points, np.float64)) + pose[:3]
 
 
 def box_mesh(center, quat, half) -> tuple[np.ndarray, np.ndarray]:

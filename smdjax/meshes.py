@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from .geometry_np import matrix_to_quat as matrix_to_quat_np
 from .scenes.cloth import ClothMesh
 from .sim.base import RigidSpec
 
@@ -223,24 +224,6 @@ def principal_frame(vertices: np.ndarray, faces: np.ndarray | None = None) -> tu
     local = (vertices - mean) @ axes
     centre = mean + axes @ (0.5 * (local.min(0) + local.max(0)))
     return centre, axes
-
-
-def matrix_to_quat_np(m: np.ndarray) -> np.ndarray:
-    """xyzw quaternion of a rotation matrix ``(3, 3)``."""
-    tr = np.trace(m)
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
-        q[i] = 0.25 * s
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    return q / np.linalg.norm(q)
 
 
 # --------------------------------------------------------------------------------------------

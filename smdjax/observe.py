@@ -35,6 +35,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from . import geometry_np
+
 BACKGROUND_ID = 0
 RIGID_ID = 1
 DEFORMABLE_ID = 2
@@ -615,19 +617,12 @@ def _icosphere(radius: float) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _quat_rotate_np(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate ``v (N, 3)`` by one xyzw quaternion ``q (4,)``."""
-    u, w = q[:3], q[3]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def rigid_mesh(scene, rigid_pose: np.ndarray) -> SceneMesh:
     """The rigid body's camera mesh (:data:`RIGID_ID`, world frame) at ``rigid_pose (7,)``
     ``[px, py, pz, qx, qy, qz, qw]``: its body-frame mesh moved by the pose (the first of :func:`scene_meshes`)."""
     pose = np.asarray(rigid_pose, np.float64)
     rv = np.asarray(scene.rigid.mesh_vertices, np.float64).reshape(-1, 3)
-    return SceneMesh(_quat_rotate_np(pose[3:], rv) + pose[:3], np.asarray(scene.rigid.mesh_faces), RIGID_ID, "rigid")
+    return SceneMesh(geometry_np.transform_points(pose, rv), np.asarray(scene.rigid.mesh_faces), RIGID_ID, "rigid")
 
 
 def scene_meshes(scene, particle_q: np.ndarray, rigid_pose: np.ndarray) -> list[SceneMesh]:

@@ -29,7 +29,7 @@ from . import arm, costs, geometry, observe, sparse, tracking
 from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage, stage_loss
 from .sim import get_backend
 from .sim.base import SimState
-from .sim.newton import check_health
+from .sim.health import check_health
 from .tasks import build_instance, get_task
 
 ERROR_MODULES = ("plan", "sparse", "dense", "rigid_tracking", "optimization", "other")

@@ -106,3 +106,37 @@ def test_plane_normal_and_quality():
     assert abs(float(eq) - 1.0) < 1e-5
     collinear = geometry.plane_normal(jnp.zeros(3), jnp.array([1.0, 0, 0]), jnp.array([2.0, 0, 0]))
     assert np.all(np.isfinite(np.asarray(collinear)))
+
+
+def _random_poses(rng, n):
+    q = rng.normal(size=(n, 4))
+    return np.concatenate([rng.normal(size=(n, 3)) * 0.3, q / np.linalg.norm(q, axis=1, keepdims=True)], axis=1)
+
+
+def test_numpy_twin_matches_the_jax_pose_math():
+    """smdjax.geometry_np and smdjax.geometry agree (float64) on every function they share."""
+    from smdjax import geometry_np
+
+    rng = np.random.default_rng(SEED)
+    with jax.enable_x64(True):
+        for a, b in zip(_random_poses(rng, 8), _random_poses(rng, 8)):
+            ja, jb = jnp.asarray(a), jnp.asarray(b)
+            pts = rng.normal(size=(5, 3))
+            np.testing.assert_allclose(geometry_np.quat_multiply(a[3:], b[3:]), geometry.quat_multiply(ja[3:], jb[3:]))
+            np.testing.assert_allclose(geometry_np.quat_rotate(a[3:], pts), geometry.quat_rotate(ja[3:], pts))
+            np.testing.assert_allclose(geometry_np.pose_compose(a, b), geometry.pose_compose(ja, jb), atol=1e-12)
+            np.testing.assert_allclose(geometry_np.pose_inverse(a), geometry.pose_inverse(ja), atol=1e-12)
+            np.testing.assert_allclose(geometry_np.transform_points(a, pts), geometry.transform_points(ja, pts))
+            rot = geometry_np.quat_to_matrix(a[3:])
+            np.testing.assert_allclose(rot, geometry.quat_to_matrix(ja[3:]), atol=1e-12)
+            q = geometry_np.matrix_to_quat(rot)
+            np.testing.assert_allclose(q * np.sign(q[3]), geometry.matrix_to_quat(jnp.asarray(rot)), atol=1e-12)
+            axis = rng.normal(size=3)
+            np.testing.assert_allclose(
+                geometry_np.quat_from_axis_angle(axis, 0.7),
+                geometry.quat_from_axis_angle(jnp.asarray(axis / np.linalg.norm(axis)), 0.7),
+            )
+            fit = geometry_np.fit_rigid_transform(pts, geometry_np.transform_points(a, pts))
+            np.testing.assert_allclose(
+                geometry_np.transform_points(fit, pts), geometry_np.transform_points(a, pts), atol=1e-9
+            )

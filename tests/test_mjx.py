@@ -160,3 +160,39 @@ def test_task_scenes_build_or_refuse_clearly():
     assert mujoco.MjModel.from_xml_string(smd_mjx.build_mjcf(small_racket)).nv == 3 * small_racket.num_particles
     with pytest.raises(smd_mjx.MjxSceneTooLarge, match="sim.backend=newton"):
         smd_mjx.build_mjcf(racket_task.build({}, 0).scene)
+
+
+_WITHOUT_WARP = """
+import sys
+sys.modules["warp"] = None  # any `import warp` now raises ImportError
+import jax.numpy as jnp
+import numpy as np
+import smdjax.pipeline  # noqa: F401  (the episode's module graph)
+from smdjax.sim import get_backend
+from smdjax.sim import mjx as smd_mjx
+from smdjax.sim.health import check_health
+scene = smd_mjx.patch_scene(resolution=2, size=0.04)
+rollout = get_backend("mjx").make_rollout(scene, 1, 1)
+poses = jnp.zeros((1, 2, 7)).at[..., 6].set(1.0).at[..., 2].set(0.1)
+grasp = np.asarray(scene.grasp_indices)
+held = np.concatenate([scene.cloth.vertices[grasp], np.ones((grasp.size, 1))], axis=-1)
+_, traj = rollout(rollout.initial_state(), poses, jnp.asarray(np.broadcast_to(held, (1, 2, grasp.size, 4))))
+check_health(np.asarray(traj), scene)
+loaded = sorted(m for m in sys.modules if m.startswith(("newton", "smdjax.sim.newton", "smdjax.kernels")))
+assert not loaded, loaded
+print("ok", np.asarray(traj).shape)
+"""
+
+
+def test_mjx_rollout_and_health_check_run_without_warp():
+    """An MJX episode's modules, a rollout and the health check never need Warp or Newton.
+
+    mujoco.mjx itself tries ``import warp`` (for its optional Warp implementation) and carries on
+    without it, so the subprocess makes Warp unimportable instead of checking ``sys.modules``.
+    """
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _WITHOUT_WARP], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "ok (1, 2, 4, 3)" in done.stdout

@@ -9,7 +9,8 @@ import pytest
 from conftest import capsule_path, grasp_lift, tiny_scene
 
 from smdjax.sim import SimState, SimulationError
-from smdjax.sim.newton import NewtonBackend, check_health
+from smdjax.sim.health import check_health
+from smdjax.sim.newton import NewtonBackend
 
 # Central differences in float32 through ~100 substeps: relative agreement we require.
 FD_STEP = 3e-4  # smaller steps hit float32 noise, larger ones average over contact events

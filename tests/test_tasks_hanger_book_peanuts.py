@@ -40,7 +40,7 @@ def test_build_reproducible_and_randomised(name):
 @pytest.mark.parametrize("name", ["hanger", "book", "peanuts"])
 def test_steps_without_blowing_up(name):
     from smdjax.sim import get_backend
-    from smdjax.sim.newton import check_health
+    from smdjax.sim.health import check_health
 
     task = get_task(name)
     inst = task.build(SMALL, 0)

@@ -27,7 +27,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import contacts as contact_kernels
-from .base import SceneSpec, SimState, SimulationError
+from .base import SceneSpec, SimState
 
 # Seam springs are much stiffer than the cloth so stitched layers stay together.
 _SEAM_STIFFNESS_FACTOR = 4.0
@@ -458,28 +458,3 @@ def _cached_rollout(scene, num_worlds, num_frames, device, capture) -> NewtonRol
 
 def make_backend(**options) -> NewtonBackend:
     return NewtonBackend(**options)
-
-
-def check_health(trajectory: np.ndarray, scene: SceneSpec) -> None:
-    """Raise :class:`SimulationError` if a trajectory ``(B, F + 1, P, 3)`` blew up.
-
-    Checks: NaN/inf positions, particles beyond ``scene.max_extent`` [m] from the origin, and
-    per-frame particle speeds above ``scene.max_speed`` [m/s].
-    """
-    trajectory = np.asarray(trajectory)
-    if not np.all(np.isfinite(trajectory)):
-        world, frame = np.argwhere(~np.isfinite(trajectory))[0][:2]
-        raise SimulationError(
-            f"simulation produced NaN/inf (world {world}, frame {frame}); reduce the time step "
-            "(sim.substeps) or the contact stiffness"
-        )
-    extent = np.abs(trajectory).max()
-    if extent > scene.max_extent:
-        raise SimulationError(f"particles left the scene ({extent:.2f} m from the origin > {scene.max_extent} m)")
-    if trajectory.shape[1] > 1:
-        speed = np.linalg.norm(np.diff(trajectory, axis=1), axis=-1).max() / scene.frame_dt
-        if speed > scene.max_speed:
-            raise SimulationError(
-                f"runaway particle velocity {speed:.1f} m/s > {scene.max_speed} m/s: the simulation is "
-                "unstable (increase sim.substeps, lower contact stiffness, or raise particle mass)"
-            )

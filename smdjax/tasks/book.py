@@ -239,7 +239,7 @@ class BookTask:
         """Scripted expert (see module doc); returns the final relative pose T_rd and the success report."""
         import jax.numpy as jnp
 
-        from ..sim.newton import check_health
+        from ..sim.health import check_health
 
         poses, targets = self.demo_trajectory(instance)
         rollout = backend.make_rollout(instance.scene, 1, poses.shape[0] - 1)

@@ -18,10 +18,10 @@ import json
 
 import numpy as np
 
-from ..meshes import matrix_to_quat_np
+from .. import geometry_np
 from ..scenes import data_path
 from ..scenes.cloth import ClothMesh
-from ..scenes.primitives import quat_mul, quat_rotate_np, sample_uniform, transform_points_np
+from ..scenes.primitives import sample_uniform
 
 # Trimmed rigid fit of a deformable's frame: share of worst-fitting points dropped, refits.
 FIT_TRIM = 0.3
@@ -61,26 +61,15 @@ def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([0.0, 0.0, np.sin(0.5 * yaw), np.cos(0.5 * yaw)])
 
 
-def pose(position, quat) -> np.ndarray:
-    """``(7,)`` pose from a position [m] and an xyzw quaternion."""
-    q = np.asarray(quat, np.float64)
-    return np.concatenate([np.asarray(position, np.float64), q / np.linalg.norm(q)])
-
-
-def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose product ``a * b`` (apply ``b`` then ``a``)."""
-    return pose(quat_rotate_np(a[3:], b[:3]) + a[:3], quat_mul(a[3:], b[3:]))
-
-
-def inverse(a: np.ndarray) -> np.ndarray:
-    """Inverse of a pose."""
-    qc = a[3:] * np.array([-1.0, -1.0, -1.0, 1.0])
-    return pose(-quat_rotate_np(qc, a[:3]), qc)
-
-
-def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
-    """``(3, 3)`` rotation matrix of an xyzw quaternion."""
-    return np.stack([quat_rotate_np(q, e) for e in np.eye(3)], axis=1)
+# The numpy pose math lives in smdjax.geometry_np; these are the names the task modules use.
+pose = geometry_np.pose_from
+compose = geometry_np.pose_compose
+inverse = geometry_np.pose_inverse
+quat_mul = geometry_np.quat_multiply
+quat_rotate_np = geometry_np.quat_rotate
+quat_to_matrix_np = geometry_np.quat_to_matrix
+matrix_to_quat_np = geometry_np.matrix_to_quat
+transform_points_np = geometry_np.transform_points
 
 
 def smoothstep(n: int) -> np.ndarray:
@@ -145,14 +134,6 @@ def grasp_schedule(rest: np.ndarray, keyframes: list) -> np.ndarray:
     return np.asarray(rows, np.float32)
 
 
-def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ca, cb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, cb - r @ ca
-
-
 def lift_targets(
     instance, num_frames: int, height: float, pull: float = 0.0, frame_quat: np.ndarray | None = None
 ) -> np.ndarray:
@@ -181,12 +162,12 @@ def fit_frame(
     a = np.asarray(rest_local, np.float64)
     b = np.asarray(current, np.float64)
     keep = np.arange(a.shape[0])
-    r, t = _kabsch(a, b)
+    r, t = geometry_np.kabsch(a, b)
     for _ in range(iterations):
         resid = np.linalg.norm(a @ r.T + t - b, axis=1)
         n_keep = max(3, int(round((1.0 - trim) * a.shape[0])))
         keep = np.argsort(resid, kind="stable")[:n_keep]
-        r, t = _kabsch(a[keep], b[keep])
+        r, t = geometry_np.kabsch(a[keep], b[keep])
     return pose(t, matrix_to_quat_np(r))
 
 

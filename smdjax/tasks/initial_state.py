@@ -68,7 +68,7 @@ def apply_initial_deformation(instance, backend, task_config: dict | None = None
       A new instance (the input is unchanged); ``instance.extras["initial_deformation"]`` records
       what was drawn. Raises :class:`smdjax.sim.base.SimulationError` if the settle blows up.
     """
-    from ..sim.newton import check_health
+    from ..sim.health import check_health
 
     opts = deformation_options(task_config)
     if opts["kind"] == "none":

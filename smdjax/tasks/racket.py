@@ -210,7 +210,7 @@ class RacketTask:
         rollout = backend.make_rollout(instance.scene, 1, total)
         _, trajectory = rollout(rollout.initial_state(), jnp.asarray(poses[None]), jnp.asarray(targets[None]))
         trajectory = np.asarray(trajectory[0])
-        from ..sim.newton import check_health
+        from ..sim.health import check_health
 
         check_health(trajectory[None], instance.scene)
         final_q = trajectory[-1]
