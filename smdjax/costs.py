@@ -7,9 +7,11 @@
 Numerics (both values equal the paper's equations up to O(eps)):
 
 * distances use ``safe_norm`` so the gradient is finite (zero) at zero distance;
-* the angle is evaluated as ``atan2(|c_r x c_d|, c_r . c_d)`` of the unnormalised plane vectors,
-  which equals ``arccos(n_r . n_d)`` but has finite gradients at parallel and anti-parallel
-  normals, where ``arccos`` has an infinite derivative.
+* the angle is evaluated as ``atan2(|n_r x n_d|, n_r . n_d)`` of the unit normals
+  (:func:`smdjax.geometry.plane_normal`), which equals ``arccos(n_r . n_d)`` but has finite
+  gradients at parallel and anti-parallel normals, where ``arccos`` has an infinite derivative.
+  Normalising first makes the angle scale-free: triangles with 1 mm legs give the same angle as
+  triangles with 1 m legs (an epsilon on the unnormalised vectors, in m^4, would bias small ones).
 
 Near-collinear policy: a triple is chosen at construction time so both triangles have quality
 >= ``smdjax.sparse.MIN_PLANE_QUALITY`` (else an error). At run time a triangle can still collapse
@@ -26,27 +28,38 @@ import jax.numpy as jnp
 
 from . import geometry
 
-# Safe-norm epsilon for distances [m] and for plane vectors [m^2].
+# Safe-norm epsilon for distances [m] and for the sine between unit normals [].
 DISTANCE_EPS = 1e-9
-PLANE_EPS = 1e-12
+SINE_EPS = 1e-12
 # Triangle quality below which the directional cost fades out (see module docstring).
 COLLINEAR_QUALITY = 0.05
 
 
 @jax.jit
 def position_cost(rigid_keypoints: jax.Array, deformable_keypoints: jax.Array) -> jax.Array:
-    """c_pos [m]: mean distance of ``(N_s, 3)`` rigid and deformable keypoint pairs [m]."""
+    """c_pos [m]: mean distance of ``(N_s, 3)`` rigid and deformable keypoint pairs [m] (``N_s >= 1``)."""
+    if (
+        rigid_keypoints.shape != deformable_keypoints.shape
+        or rigid_keypoints.ndim != 2
+        or rigid_keypoints.shape[0] == 0
+    ):
+        raise ValueError(
+            "position_cost needs rigid and deformable keypoints of one shape (N_s, 3) with N_s >= 1 pairs, got "
+            f"{rigid_keypoints.shape} and {deformable_keypoints.shape}"
+        )
     return jnp.mean(geometry.safe_norm(rigid_keypoints - deformable_keypoints, eps=DISTANCE_EPS))
 
 
-def _angle_between(a: jax.Array, b: jax.Array) -> jax.Array:
-    cross = geometry.safe_norm(jnp.cross(a, b), eps=PLANE_EPS)
-    dot = jnp.dot(a, b)
-    # A vanished plane vector (exactly collinear keypoints) leaves atan2(0, 0), whose gradient is
-    # NaN; the angle is meaningless there and the confidence fades it out, so return 0 with a zero
-    # gradient (double `where`, so the unused branch sees safe inputs).
-    degenerate = cross + jnp.abs(dot) < PLANE_EPS * PLANE_EPS
-    angle = jnp.arctan2(jnp.where(degenerate, 0.0, cross), jnp.where(degenerate, 1.0, dot))
+def _angle_between_normals(n_r: jax.Array, n_d: jax.Array) -> jax.Array:
+    """Angle [rad] in ``[0, pi]`` between unit normals ``(3,)``; 0 where either is the zero vector."""
+    sine = geometry.safe_norm(jnp.cross(n_r, n_d), eps=SINE_EPS)
+    cosine = jnp.dot(n_r, n_d)
+    # Unit vectors have sine^2 + cosine^2 = 1, so sine + |cosine| >= 1. A zero normal (collinear
+    # keypoints, see geometry.plane_normal) leaves atan2(0, 0), whose gradient is NaN; the angle is
+    # meaningless there and the confidence fades it out, so return 0 with a zero gradient (double
+    # `where`, so the unused branch sees safe inputs).
+    degenerate = sine + jnp.abs(cosine) < 0.5
+    angle = jnp.arctan2(jnp.where(degenerate, 0.0, sine), jnp.where(degenerate, 1.0, cosine))
     return jnp.where(degenerate, 0.0, angle)
 
 
@@ -60,7 +73,7 @@ def orientation_confidence(rigid_plane: jax.Array, deformable_plane: jax.Array) 
 @jax.jit
 def orientation_angle(rigid_plane: jax.Array, deformable_plane: jax.Array) -> jax.Array:
     """Raw ``arccos(n_r . n_d)`` [rad] for ``(3, 3)`` plane keypoints (rows k1, k2, k3)."""
-    return _angle_between(geometry.plane_cross(*rigid_plane), geometry.plane_cross(*deformable_plane))
+    return _angle_between_normals(geometry.plane_normal(*rigid_plane), geometry.plane_normal(*deformable_plane))
 
 
 @jax.jit

@@ -17,9 +17,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Below this squared norm a rotation vector is treated with its Taylor expansion.
 _SMALL_ANGLE_SQ = 1e-12
+# Twice a triangle's area below this share of its summed squared edge lengths counts as collinear
+# (scale-free; about 10 float32 roundings of the cross product of unit-scale edges).
+COLLINEAR_RELATIVE_AREA = 1e-6
 
 
 # --------------------------------------------------------------------------------------------
@@ -180,8 +184,15 @@ def farthest_point_sampling(
       ``(num_samples,)`` int32 indices in selection order. Each new sample maximises the distance
       to the samples chosen so far (ties break to the lowest index). If fewer valid points than
       ``num_samples`` exist, the remaining entries repeat already chosen indices.
+
+    Raises:
+      ValueError: ``points`` not ``(N, 3)`` with ``N >= 1``, ``num_samples < 1``, ``start_index``
+        outside ``[0, N - 1]`` or on a masked entry, or non-finite valid points. Inputs traced by
+        ``jit``/``vmap`` have no values to check: the start index and finiteness checks then run
+        only where the caller passes concrete arrays (validate at the Python boundary).
     """
     points = jnp.asarray(points)
+    _check_fps_inputs(points, num_samples, start_index, mask)
     n = points.shape[0]
     valid = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask, bool)
     start = jnp.asarray(start_index, jnp.int32)
@@ -200,6 +211,41 @@ def farthest_point_sampling(
     min_sq = jnp.full((n,), inf, points.dtype)
     indices, _ = jax.lax.fori_loop(1, num_samples, body, (indices, min_sq))
     return indices
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_fps_inputs(points: jax.Array, num_samples, start_index, mask) -> None:
+    """The checks of :func:`farthest_point_sampling` (values only where the inputs are concrete)."""
+    if points.ndim != 2 or points.shape[0] == 0 or points.shape[1] != 3:
+        raise ValueError(f"farthest_point_sampling: points must be (N, 3) with N >= 1, got shape {points.shape}")
+    n = points.shape[0]
+    if isinstance(num_samples, bool) or not isinstance(num_samples, (int, np.integer)) or num_samples < 1:
+        raise ValueError(f"farthest_point_sampling: num_samples must be an integer >= 1, got {num_samples!r}")
+    if mask is not None and jnp.shape(mask) != (n,):
+        raise ValueError(f"farthest_point_sampling: mask must have shape ({n},), got {jnp.shape(mask)}")
+    valid = None if mask is None or not _is_concrete(mask) else np.asarray(mask, bool)
+    if _is_concrete(start_index):
+        start = np.asarray(start_index)
+        if start.ndim != 0 or start.dtype.kind not in "iu":
+            raise ValueError(f"farthest_point_sampling: start_index must be an integer, got {start_index!r}")
+        if not 0 <= int(start) < n:
+            raise ValueError(
+                f"farthest_point_sampling: start_index must be in [0, {n - 1}] for {n} points, got {int(start)}"
+            )
+        if valid is not None and not valid[int(start)]:
+            raise ValueError(f"farthest_point_sampling: start_index {int(start)} points at a masked (invalid) entry")
+    if _is_concrete(points):
+        bad = ~np.all(np.isfinite(np.asarray(points)), axis=1)
+        if valid is not None:
+            bad &= valid
+        if bad.any():
+            raise ValueError(
+                f"farthest_point_sampling: {int(bad.sum())} of {n} points are not finite (NaN/inf), first at "
+                f"row {int(np.argmax(bad))}; FPS would return duplicates"
+            )
 
 
 def knn(query: jax.Array, points: jax.Array, k: int, mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
@@ -255,26 +301,39 @@ def plane_cross(p1: jax.Array, p2: jax.Array, p3: jax.Array) -> jax.Array:
     return jnp.cross(p2 - p1, p3 - p1)
 
 
-def plane_normal(p1: jax.Array, p2: jax.Array, p3: jax.Array, eps: float = 1e-12) -> jax.Array:
+def _plane_cross_checked(p1: jax.Array, p2: jax.Array, p3: jax.Array):
+    """``(c, |c|^2, sum of squared edge lengths, collinear)`` of a triangle (see :func:`plane_normal`)."""
+    c = plane_cross(p1, p2, p3)
+    c_sq = jnp.sum(c * c, axis=-1)
+    edges = jnp.sum((p2 - p1) ** 2, axis=-1) + jnp.sum((p3 - p2) ** 2, axis=-1) + jnp.sum((p1 - p3) ** 2, axis=-1)
+    collinear = c_sq <= (COLLINEAR_RELATIVE_AREA * edges) ** 2
+    return c, c_sq, edges, collinear
+
+
+def plane_normal(p1: jax.Array, p2: jax.Array, p3: jax.Array) -> jax.Array:
     """Unit normal ``(..., 3)`` of the plane through three points (right-hand rule, p1->p2->p3).
 
-    For collinear points the cross product vanishes; ``eps`` [m^2] keeps the result finite (it then
-    shrinks towards zero instead of becoming NaN). Use :func:`triangle_quality` to detect that case.
+    Scale-free: the same triangle gives the same normal at 1 mm and at 1 m. Collinear points have
+    no plane; where ``|c| <= COLLINEAR_RELATIVE_AREA * (sum of squared edges)`` (triangle quality
+    below ~3.5e-6) the result is the zero vector with a zero gradient instead of NaN. Use
+    :func:`triangle_quality` to detect that case.
     """
-    c = plane_cross(p1, p2, p3)
-    return c / jnp.sqrt(jnp.sum(c * c, axis=-1, keepdims=True) + eps * eps)
+    c, c_sq, _, collinear = _plane_cross_checked(p1, p2, p3)
+    # Double `where`: the unused branch sees a safe input, so no NaN leaks into the gradient.
+    inv_norm = jax.lax.rsqrt(jnp.where(collinear, 1.0, c_sq))
+    return jnp.where(collinear[..., None], 0.0, c * inv_norm[..., None])
 
 
 def triangle_quality(p1: jax.Array, p2: jax.Array, p3: jax.Array) -> jax.Array:
     """Scale-free shape quality in ``[0, 1]``: 1 for equilateral, 0 for collinear points.
 
-    ``4 sqrt(3) area / (sum of squared edge lengths)``. The area goes through :func:`safe_norm`
-    (eps 1e-12 m^2) so the gradient is finite (zero) at exactly collinear points, where ``|c|`` has
-    none: a flat cloth grid makes such triples, and one NaN there poisons the whole update.
+    ``4 sqrt(3) area / (sum of squared edge lengths)``. Exactly 0 (with a zero gradient, where
+    ``|c|`` has none) for the collinear triangles of :func:`plane_normal`: a flat cloth grid makes
+    such triples, and one NaN there poisons the whole update.
     """
-    area = 0.5 * safe_norm(plane_cross(p1, p2, p3), eps=1e-12)
-    edges = jnp.sum((p2 - p1) ** 2, axis=-1) + jnp.sum((p3 - p2) ** 2, axis=-1) + jnp.sum((p1 - p3) ** 2, axis=-1)
-    return 4.0 * jnp.sqrt(3.0) * area / jnp.maximum(edges, 1e-30)
+    _, c_sq, edges, collinear = _plane_cross_checked(p1, p2, p3)
+    twice_area = jnp.where(collinear, 0.0, jnp.sqrt(jnp.where(collinear, 1.0, c_sq)))
+    return 2.0 * jnp.sqrt(3.0) * twice_area / jnp.where(collinear, 1.0, edges)
 
 
 def fit_rigid_transform(body_points: jax.Array, world_points: jax.Array) -> jax.Array:

@@ -61,7 +61,7 @@ def rigid_keypoints(points: np.ndarray, num_keypoints: int = 40, start_index: in
     """K_r: indices ``(N_r,)`` of ``points (N, 3)`` by farthest point sampling."""
     lo, hi = RIGID_KEYPOINT_RANGE
     if not lo <= num_keypoints <= hi:
-        raise ValueError(f"N_r must be in [{lo}, {hi}], got {num_keypoints}")
+        raise ValueError(f"sparse.num_rigid_keypoints (N_r) must be in [{lo}, {hi}], got {num_keypoints}")
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[0] < num_keypoints or not np.all(np.isfinite(points)):
         raise DegenerateKeypointsError(
@@ -95,12 +95,24 @@ def sparse_correspondences(
       num_pairs: N_s in [3, 6].
 
     Raises:
+      ValueError: ``tau`` or ``num_pairs`` out of range, or a keypoint set that is not ``(N, 3)``
+        of finite values (the message names the set and the first bad row).
       DegenerateKeypointsError: fewer than 3 mutual pairs under tau (the message names tau and
         the closest distance found), or every candidate triple is collinear.
     """
     lo, hi = SPARSE_PAIR_RANGE
-    if not lo <= num_pairs <= hi:
-        raise ValueError(f"N_s must be in [{lo}, {hi}], got {num_pairs}")
+    if isinstance(num_pairs, bool) or not isinstance(num_pairs, (int, np.integer)) or not lo <= num_pairs <= hi:
+        raise ValueError(f"sparse.num_pairs (N_s) must be an integer in [{lo}, {hi}], got {num_pairs!r}")
+    if isinstance(tau, bool) or not isinstance(tau, (int, float, np.integer, np.floating)) or not 0 < tau < np.inf:
+        raise ValueError(f"sparse.tau must be a finite distance > 0 [m], got {tau!r}")
+    _check_keypoint_set("rigid_points_world (K_r in the demonstration's final state)", rigid_points_world)
+    _check_keypoint_set("deformable_points_world (K_d in the demonstration's final state)", deformable_points_world)
+    _check_keypoint_set("rigid_points_body (K_r in the rigid body frame)", rigid_points_body)
+    if np.shape(rigid_points_body) != np.shape(rigid_points_world):
+        raise ValueError(
+            f"rigid_points_body {np.shape(rigid_points_body)} and rigid_points_world "
+            f"{np.shape(rigid_points_world)} must hold the same keypoints"
+        )
     kr = jnp.asarray(rigid_points_world, jnp.float32)
     kd = jnp.asarray(deformable_points_world, jnp.float32)
     keep, nearest_d, dist = (np.asarray(x) for x in geometry.mutual_nearest_neighbors(kr, kd, tau))
@@ -124,6 +136,20 @@ def sparse_correspondences(
         tau=float(tau),
         plane_order=plane_order,
     )
+
+
+def _check_keypoint_set(name: str, points) -> None:
+    """Raise a ValueError naming ``name`` unless ``points`` is a non-empty ``(N, 3)`` finite array."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[0] == 0 or points.shape[1] != 3:
+        raise ValueError(f"{name} must be an (N, 3) array with N >= 1 [m], got shape {points.shape}")
+    bad = ~np.all(np.isfinite(points), axis=1)
+    if bad.any():
+        raise ValueError(
+            f"{name} has {int(bad.sum())} non-finite (NaN/inf) keypoint(s) of {points.shape[0]}, first at row "
+            f"{int(np.argmax(bad))}: {points[int(np.argmax(bad))].tolist()}; the demonstration or its observation "
+            "produced invalid positions"
+        )
 
 
 def _best_plane_triple(rigid: np.ndarray, deformable: np.ndarray) -> np.ndarray:
