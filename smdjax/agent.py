@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry, perception, sparse, tracking
+from . import geometry, geometry_np, perception, sparse, tracking
 from .boundary import agent_side
 from .interface import Command, DemoRecord, Percept, pinch
 from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage, stage_loss
@@ -261,7 +261,7 @@ class Agent:
         final_q = belief.positions
         kr_idx = sparse.rigid_keypoints(tool_cloud, cfg.num_rigid_keypoints)
         rigid_keypoints = tool_cloud[kr_idx]
-        kr_world = perception.transform(record.tool_poses[-1], rigid_keypoints)
+        kr_world = geometry_np.transform_points(record.tool_poses[-1], rigid_keypoints)
         corr = sparse.sparse_correspondences(kr_world, final_q[skeleton], rigid_keypoints, cfg.tau, cfg.num_pairs)
         visible = tracking.visible_particles(
             self.cameras, start_q[: model.scene.cloth.num_particles], model.scene.cloth.faces
@@ -376,7 +376,7 @@ class Agent:
         corr = self.lesson.correspondences
         q0 = self.belief.positions
         return build_annotated_keypoints(
-            perception.transform(self.tool_pose, self.rigid_keypoints),
+            geometry_np.transform_points(self.tool_pose, self.rigid_keypoints),
             q0[self.skeleton_particles],
             sparse_pairs_local=list(zip(corr.rigid_indices.tolist(), corr.deformable_indices.tolist())),
             deformable_region_rows=deformable_regions_from_particles(self.skeleton_particles, self.model.regions, q0),
@@ -474,7 +474,7 @@ class Agent:
         if same:
             plane_order = corr.plane_order
         else:  # another set of pairs than C_sparse: its own best plane triple in the demonstration
-            kr = perception.transform(self.lesson.final_tool_pose, self.lesson.rigid_keypoints)[rigid_rows]
+            kr = geometry_np.transform_points(self.lesson.final_tool_pose, self.lesson.rigid_keypoints)[rigid_rows]
             plane_order = sparse.best_plane_triple(kr, self.lesson.skeleton_final[deform_rows])
         rigid_pairs = self.rigid_keypoints[rigid_rows]
         return KeypointProblem(

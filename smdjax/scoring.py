@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from .boundary import world_only
-from .tasks.common import transform_points_np
+from .geometry_np import transform_points
 
 #: A failed episode whose deformable keypoints (transferred at the start, or tracked at the end) are
 #: off by more than this mean distance [m] is attributed to C_dense (module ``dense``).
@@ -161,8 +161,8 @@ def score_episode(world, demo_world, report: dict) -> dict:
         f = int(entry["frame"])
         true_kd = surface_positions(trajectory[f, :n_cloth], faces, tris, barys)
         deform_err.append(np.linalg.norm(entry["deformable"] - true_kd, axis=1))
-        true_kr = transform_points_np(poses[f].astype(np.float64), rigid_truth)
-        believed_kr = transform_points_np(entry["tool_pose"], entry["rigid_body"])
+        true_kr = transform_points(poses[f].astype(np.float64), rigid_truth)
+        believed_kr = transform_points(entry["tool_pose"], entry["rigid_body"])
         rigid_err.append(np.linalg.norm(believed_kr - true_kr, axis=1))
     deform_err, rigid_err = np.asarray(deform_err), np.asarray(rigid_err)
     errors = {

@@ -31,13 +31,11 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from . import observe
+from . import geometry_np, observe
 from .boundary import Truth, world_only
 from .interface import Command, DemoRecord, Percept, pinch
 from .sim.base import SceneSpec, SimState
-from .sim.newton import check_health
-from .tasks.common import compose as pose_compose
-from .tasks.common import inverse as pose_inverse
+from .sim.health import check_health
 
 #: Physical parameters drawn per instance and their default relative half-ranges: each is the task's
 #: nominal value times a factor drawn uniformly from ``[1 - r, 1 + r]`` (seeded by the instance seed).
@@ -176,7 +174,8 @@ class World:
         From now on the tool follows the hand with the error of that belief."""
         t = self._truth
         believed = np.asarray(believed_pose, np.float64)
-        t.tool_in_hand_pose = pose_compose(pose_inverse(believed), np.asarray(t.rigid_pose, np.float64))
+        true_pose = np.asarray(t.rigid_pose, np.float64)
+        t.tool_in_hand_pose = geometry_np.pose_compose(geometry_np.pose_inverse(believed), true_pose)
         t.hand_pose = believed.astype(np.float32)
         t.tool_in_hand = True
 
@@ -195,7 +194,7 @@ class World:
             )
         self._update_pinches(points[0], closed.max(axis=0) > 0.5)
         if t.tool_in_hand:
-            rigid = np.stack([pose_compose(p, t.tool_in_hand_pose) for p in poses]).astype(np.float32)
+            rigid = np.stack([geometry_np.pose_compose(p, t.tool_in_hand_pose) for p in poses]).astype(np.float32)
         else:  # the tool lies where it is
             rigid = np.broadcast_to(t.rigid_pose, (frames + 1, 7)).astype(np.float32)
         held = t.pinched >= 0

@@ -28,7 +28,7 @@ import dataclasses
 
 import numpy as np
 
-from .. import perception
+from .. import geometry_np, perception
 from ..boundary import world_only
 from ..scenes import hanger as hanger_scene
 from ..scenes import shirt as shirt_scene
@@ -104,7 +104,7 @@ def _shirt_params_from_footprint(cloud: np.ndarray, box) -> shirt_scene.ShirtPar
     width and neck width nominal, scaled with the length."""
     nominal = shirt_scene.ShirtParams()
     pose = box.pose()
-    local = perception.transform(common.inverse(pose), cloud)
+    local = geometry_np.transform_points(common.inverse(pose), cloud)
     length = float(box.extent[0])
     lower = local[local[:, 0] < 0.0]  # the hem half (box centre at mid-length)
     body = float(np.ptp(np.quantile(lower[:, 1], [0.01, 0.99]))) if lower.shape[0] > 20 else nominal.body_width
@@ -342,7 +342,7 @@ class HangerTask(Task):
         """Scripted expert (see module doc); returns the final relative pose T_rd and the success report."""
         import jax.numpy as jnp
 
-        from ..sim.newton import check_health
+        from ..sim.health import check_health
 
         poses, targets = self.demo_trajectory(instance)
         rollout = backend.make_rollout(instance.scene, 1, poses.shape[0] - 1)
