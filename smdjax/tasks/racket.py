@@ -123,11 +123,15 @@ class RacketTask(Task):
         ``racket_pose (7,)``, ``cloth`` (None or a user ClothMesh)."""
         rng = np.random.default_rng(seed)
         params = sample_racket(cfg["subtype"], rng, tuple(cfg["scale_range"]))
-        user_rigid, user_cloth = common.user_meshes(cfg, seed)
-        rigid = user_rigid if user_rigid is not None else make_racket(params, seed=seed)
+        reference = make_racket(params, seed=seed)
+        # a user's racket is registered to the procedural one: +x the head, origin at the grip
+        user_rigid, user_cloth = common.user_meshes(cfg, seed, reference)
+        rigid = user_rigid if user_rigid is not None else reference
         length, width, tip = _racket_extent(rigid, None if user_rigid is not None else params)
         bag_length = length + cfg["bag_margin_length"]
         bag_width = width + cfg["bag_margin_width"]
+        if user_cloth is not None:  # laid out with the closed end at x = 0, the opening towards +x
+            bag_length, bag_width = float(np.ptp(user_cloth.vertices[:, 0])), float(np.ptp(user_cloth.vertices[:, 1]))
         yaw = np.deg2rad(rng.uniform(*cfg["bag_yaw_range_deg"]))
         offset = rng.uniform(-1, 1, 2) * cfg["bag_offset_range"]
         bag_pose = np.concatenate([[offset[0], offset[1], 0.0], common.yaw_quat(yaw)])
