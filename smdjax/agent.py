@@ -248,6 +248,7 @@ class Agent:
         first = record.percepts[0]
         self.cameras = tuple(first.cameras)
         self.demo_tool_poses = np.asarray(record.tool_poses, np.float32)
+        self.demo_percepts = tuple(record.percepts)
         tool_cloud = perception.body_cloud(record.percepts)
         model = self.task.agent_model(cfg.task_config, first, tool_cloud, record.tool_poses[0])
         belief = Belief(model, self.backend, self._observer(model, "off"))
@@ -290,6 +291,7 @@ class Agent:
         demonstration's model and keypoints are reused. Returns the transfer record."""
         lesson = self.lesson
         self.cameras = tuple(percept.cameras)
+        self.first_percept = percept
         self.fingers, self.closed = np.asarray(percept.grasp_points), np.asarray(percept.grasp_closed, np.float32)
         if percept.tool_in_hand:
             tool_pose = np.asarray(percept.tool_pose, np.float64)
@@ -384,14 +386,22 @@ class Agent:
         )
 
     @agent_method
-    def plan(self, images=()):
-        """Stages from the planner (offline stage data, or a VLM given ``images``)."""
+    def plan(self):
+        """Stages from the planner: the offline stage data, or a VLM shown the annotated keypoints over
+        the scene's observed clouds and a few observed frames of the demonstration."""
         from .planning import make_planner
+        from .planning.images import episode_planner_images, frame_indices
 
+        keypoints = self.annotated_keypoints()
+        images = ()
+        if self.config.planner != "offline":
+            clouds = lambda p: [p.clouds["rigid"], p.clouds["deformable"], p.clouds["loose"]]  # noqa: E731
+            demo = [clouds(self.demo_percepts[k]) for k in frame_indices(len(self.demo_percepts))]
+            images = episode_planner_images(keypoints, clouds(self.first_percept), demo)
         planner = make_planner(
             {"planner": self.config.planner, "task": self.config.task, "stage_data": self.model.stages or None}
         )
-        return planner.plan(f"task {self.config.task}", self.annotated_keypoints(), tuple(images))
+        return planner.plan(f"task {self.config.task}", keypoints, tuple(images))
 
     # ------------------------------------------------------------------ 4. act
     @agent_method
