@@ -35,9 +35,10 @@ import numpy as np
 
 from . import geometry, geometry_np, perception, sparse, tracking
 from .boundary import agent_side
-from .interface import Command, DemoRecord, Percept, pinch
+from .interface import Command, DemoRecord, Percept, driving_fingers, pinch
 from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage, stage_loss
-from .sim.base import SimState
+from .sim.base import SimState, SimulationError
+from .sim.health import check_health
 from .tasks import get_task
 
 TRANSFER_METHODS = ("dense", "template")
@@ -126,7 +127,8 @@ class Belief:
 
     ``predict(command)`` rolls the model forward with the commanded motions; ``correct(percept)``
     registers the prediction to the observed clouds (:class:`smdjax.tracking.Observer`), robot A's
-    held particles anchored at its fingers."""
+    held particles anchored at its fingers. Each of robot A's fingers holds one particle of the
+    model (or none), like the world's (:func:`smdjax.interface.pinch`)."""
 
     def __init__(self, model, backend, observer: tracking.Observer):
         self.model = model
@@ -134,14 +136,22 @@ class Belief:
         self.observer = observer
         q = jnp.asarray(model.scene.initial_positions())[None]
         self.state = SimState(q, jnp.zeros_like(q))
-        self.held = np.zeros(0, np.int32)  # particles held by robot A's fingers
-        self.offsets = np.zeros((0, 3), np.float32)  # particle - finger at the pinch [m]
+        self.finger_particles = np.zeros(0, np.int64)  # per finger: the particle it holds, -1: none
+        self.offsets = np.zeros((0, 3), np.float32)  # per finger: particle - finger at the pinch [m]
         self._scenes: dict = {}
 
     @property
     def positions(self) -> np.ndarray:
         """``(P, 3)`` [m] the believed particle positions."""
         return np.asarray(self.state.particle_q[0])
+
+    @property
+    def held(self) -> np.ndarray:
+        """``(H,)`` the particles held, each once (the first finger on a particle drives it)."""
+        return self.finger_particles[self._driving()]
+
+    def _driving(self) -> np.ndarray:
+        return driving_fingers(self.finger_particles)
 
     def scene(self, held: np.ndarray):
         """The model's scene with robot A holding ``held`` (cached: one compiled rollout per grasp)."""
@@ -151,23 +161,49 @@ class Belief:
         return self._scenes[key]
 
     def hold(self, particles: np.ndarray, fingers: np.ndarray) -> None:
-        """Robot A's fingers at ``fingers (G, 3)`` [m] hold ``particles (G,)`` of the model."""
-        self.held = np.asarray(particles, np.int32)
-        self.offsets = (self.positions[self.held] - np.asarray(fingers)).astype(np.float32)
+        """Robot A's fingers at ``fingers (G, 3)`` [m] hold ``particles (G,)`` of the model (the
+        agent's own grasp: it closes its fingers on particles it chose)."""
+        self.finger_particles = np.asarray(particles, np.int64)
+        self.offsets = (self.positions[self.finger_particles] - np.asarray(fingers)).astype(np.float32)
+
+    def pinch(self, command: Command) -> None:
+        """Fingers of ``command`` that close take hold of the model's cloth (:func:`pinch`), fingers
+        that open let go (replaying another robot's commands, e.g. the demonstration's)."""
+        closed = np.asarray(command.grasp_closed) > 0.5
+        g = closed.shape[1]
+        if self.finger_particles.shape[0] != g:
+            self.finger_particles, self.offsets = np.full(g, -1, np.int64), np.zeros((g, 3), np.float32)
+        closing = closed.any(axis=0) & (self.finger_particles < 0)
+        if closing.any():
+            first = np.argmax(closed, axis=0)  # the frame at which each finger closes
+            points = np.asarray(command.grasp_points)[first, np.arange(g)][closing]
+            n_cloth = self.model.scene.cloth.num_particles
+            ids = pinch(self.positions[:n_cloth], points)
+            self.finger_particles[closing] = ids
+            self.offsets[closing] = np.where(ids[:, None] >= 0, self.positions[np.maximum(ids, 0)] - points, 0.0)
+        opened = ~closed.any(axis=0)
+        self.finger_particles[opened] = -1
+        self.offsets[opened] = 0.0
 
     def targets(self, command: Command) -> np.ndarray:
-        """``(F + 1, G, 4)`` grasp targets of the held particles under ``command`` (the first ``G``
-        fingers of the command drive the held particles)."""
-        g = self.held.shape[0]
-        points = np.asarray(command.grasp_points, np.float32)[:, :g] + self.offsets[None]
-        closed = np.asarray(command.grasp_closed, np.float32)[:, :g, None]
+        """``(F + 1, H, 4)`` grasp targets of the held particles under ``command``."""
+        drive = self._driving()
+        points = np.asarray(command.grasp_points, np.float32)[:, drive] + self.offsets[drive][None]
+        closed = np.asarray(command.grasp_closed, np.float32)[:, drive, None]
         return np.concatenate([points, closed], axis=-1)
 
-    def predict(self, command: Command) -> SimState:
-        """The state after ``command`` by the model's own simulator."""
-        rollout = self.backend.make_rollout(self.scene(self.held), 1, command.num_frames)
-        state, _ = rollout(self.state, jnp.asarray(command.tool_poses[None]), jnp.asarray(self.targets(command)[None]))
-        return jax.block_until_ready(state)
+    def predict(self, command: Command) -> tuple[SimState, bool]:
+        """The state after ``command`` by the model's own simulator, and whether it stayed healthy (a
+        prediction that blew up is replaced by the current state: the correction then starts there)."""
+        scene = self.scene(self.held)
+        rollout = self.backend.make_rollout(scene, 1, command.num_frames)
+        poses, targets = jnp.asarray(command.tool_poses[None]), jnp.asarray(self.targets(command)[None])
+        state, trajectory = rollout(self.state, poses, targets)
+        try:
+            check_health(np.asarray(trajectory), scene)
+        except SimulationError:
+            return SimState(self.state.particle_q, jnp.zeros_like(self.state.particle_qd)), False
+        return jax.block_until_ready(state), True
 
     def correct(self, predicted: SimState, percept: Percept, command: Command) -> dict:
         """Register ``predicted`` to ``percept``; the held particles are anchored at the fingers."""
@@ -183,21 +219,6 @@ class Belief:
         )
         self.state = SimState(jnp.asarray(q)[None], predicted.particle_qd)
         return {"frame": int(percept.frame), **info}
-
-
-def _pinched(belief: Belief, command: Command) -> None:
-    """Fingers of a replayed command that close take hold of the model's cloth (:func:`pinch`)."""
-    closed = np.asarray(command.grasp_closed) > 0.5
-    if not closed.any():
-        belief.held, belief.offsets = np.zeros(0, np.int32), np.zeros((0, 3), np.float32)
-        return
-    first = np.argmax(closed, axis=0)  # first closed frame of each finger
-    fingers = np.asarray(command.grasp_points)[first, np.arange(first.shape[0])]
-    n_cloth = belief.model.scene.cloth.num_particles
-    ids = pinch(belief.positions[:n_cloth], fingers)
-    ids[~closed.any(axis=0)] = -1
-    belief.held = ids.astype(np.int32)
-    belief.offsets = np.where(ids[:, None] >= 0, belief.positions[np.maximum(ids, 0)] - fingers, 0.0).astype(np.float32)
 
 
 def _replay_command(record: DemoRecord, start: int, end: int) -> Command:
@@ -257,8 +278,9 @@ class Agent:
         diagnostics = []
         for prev, percept in zip(record.percepts[:-1], record.percepts[1:]):
             command = _replay_command(record, prev.frame, percept.frame)
-            _pinched(belief, command)
-            diagnostics.append(belief.correct(belief.predict(command), percept, command))
+            belief.pinch(command)
+            predicted, healthy = belief.predict(command)
+            diagnostics.append({**belief.correct(predicted, percept, command), "prediction_healthy": healthy})
         final_q = belief.positions
         kr_idx = sparse.rigid_keypoints(tool_cloud, cfg.num_rigid_keypoints)
         rigid_keypoints = tool_cloud[kr_idx]
@@ -512,9 +534,9 @@ class Agent:
     def update(self, command: Command, percept: Percept) -> None:
         """After ``command`` was executed: predict with the model, correct against ``percept``."""
         with self.belief.observer.timed("belief_rollout"):
-            predicted = self.belief.predict(command)
+            predicted, healthy = self.belief.predict(command)
         info = self.belief.correct(predicted, percept, command)
-        self.tracking.append(info)
+        self.tracking.append({**info, "prediction_healthy": healthy})
         self.tool_pose = np.asarray(percept.tool_pose, np.float32)
         self.fingers = np.asarray(command.grasp_points[-1], np.float32)
         self.closed = np.asarray(command.grasp_closed[-1], np.float32)

@@ -101,3 +101,15 @@ def pinch(cloth_q: np.ndarray, points: np.ndarray, radius: float = PINCH_RADIUS)
             pool = below if below.size else near
             out[g] = pool[np.argmax(q[pool, 2])]
     return out
+
+
+def driving_fingers(finger_particles: np.ndarray) -> np.ndarray:
+    """Indices of the fingers that drive a particle: holding one (id >= 0), and the first finger on
+    it (two fingers that pinched the same particle pull it once)."""
+    seen: set = set()
+    drive = []
+    for g, i in enumerate(np.asarray(finger_particles).tolist()):
+        if i >= 0 and i not in seen:
+            drive.append(g)
+            seen.add(i)
+    return np.asarray(drive, np.int64)

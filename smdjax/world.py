@@ -33,7 +33,7 @@ import numpy as np
 
 from . import geometry_np, observe
 from .boundary import Truth, world_only
-from .interface import Command, DemoRecord, Percept, pinch
+from .interface import Command, DemoRecord, Percept, driving_fingers, pinch
 from .sim.base import SceneSpec, SimState
 from .sim.health import check_health
 
@@ -129,6 +129,7 @@ class World:
             trajectory=[np.asarray(q[0])],
             rigid_poses=[tool_pose.copy()],
             physics_factors=dict(physics_factors),
+            scenes={},
         )
 
     @world_only
@@ -197,8 +198,8 @@ class World:
             rigid = np.stack([geometry_np.pose_compose(p, t.tool_in_hand_pose) for p in poses]).astype(np.float32)
         else:  # the tool lies where it is
             rigid = np.broadcast_to(t.rigid_pose, (frames + 1, 7)).astype(np.float32)
-        held = t.pinched >= 0
-        scene = dataclasses.replace(t.scene, grasp_indices=t.pinched[held].astype(np.int32))
+        held = driving_fingers(t.pinched)
+        scene = self._scene_holding(t.pinched[held])
         targets = np.concatenate([points[:, held] + t.pinch_offsets[held][None], closed[:, held, None]], axis=-1)
         rollout = t.backend.make_rollout(scene, 1, frames)
         state, traj = rollout(t.state, jnp.asarray(rigid[None]), jnp.asarray(targets[None], jnp.float32))
@@ -213,6 +214,14 @@ class World:
         t.fingers, t.closed = points[-1], closed[-1] > 0.5
         self.frame += frames
         return self.observe()
+
+    def _scene_holding(self, particles: np.ndarray) -> SceneSpec:
+        """The instance's scene with robot A holding ``particles`` (cached: one compiled rollout per grasp)."""
+        t = self._truth
+        key = tuple(int(i) for i in particles)
+        if key not in t.scenes:
+            t.scenes[key] = dataclasses.replace(t.scene, grasp_indices=np.asarray(particles, np.int32))
+        return t.scenes[key]
 
     def _update_pinches(self, points: np.ndarray, closing: np.ndarray) -> None:
         """Fingers that close now pinch the cloth; fingers that open let go."""

@@ -196,6 +196,12 @@ def transfer_sweep(config, seeds, out_dir=None, progress=None) -> dict:
             "final_c_ori_deg": summary.get("final_c_ori_deg"),
             "gradient_health": summary.get("gradient_health"),
             "skipped_gradient_steps": summary.get("skipped_gradient_steps"),
+            "transfer_method": summary.get("transfer_method"),
+            "transfer_keypoint_error_mean_m": summary.get("transfer_keypoint_error_mean_m"),
+            "tracking_keypoint_error_mean_m": summary.get("tracking_keypoint_error_mean_m"),
+            "rigid_keypoint_error_final_m": summary.get("rigid_keypoint_error_final_m"),
+            "physics_mismatch": summary.get("physics_mismatch"),
+            "initial_deformation": (summary.get("initial_deformation") or {}).get("kind"),
             "wall_time_s": summary.get("wall_time_s"),
             "resumed": resumed,
         }
