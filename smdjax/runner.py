@@ -20,6 +20,9 @@ from .io import write_json_atomic
 from .optim import OptimConfig
 from .pipeline import EpisodeConfig, run_episode
 
+#: Options of the run config's ``observation`` section.
+OBSERVATION_KEYS = ("seed", "cameras", "tracker")
+
 
 def _to_dict(cfg) -> dict:
     if isinstance(cfg, dict):
@@ -55,6 +58,11 @@ def episode_config(cfg) -> EpisodeConfig:
 
     c = _to_dict(cfg)
     obs = dict(c.get("observation") or {})
+    for key in obs:
+        if key not in OBSERVATION_KEYS:
+            raise ConfigError(
+                f"observation.{key}", obs[key], f"a known option of observation: {list(OBSERVATION_KEYS)}"
+            )
     optim = _section(c, "optim", OptimConfig, "optim")
     tracker = _section(obs, "tracker", TrackerConfig, "observation.tracker")
     demo, sparse, loop = dict(c.get("demo") or {}), dict(c.get("sparse") or {}), dict(c.get("closed_loop") or {})
@@ -63,7 +71,7 @@ def episode_config(cfg) -> EpisodeConfig:
         task_config=dict(c.get("task_config") or {}),
         seed=c.get("seed", 0),
         demo_seed=demo.get("seed", 0),
-        transfer=demo.get("transfer", "template"),
+        transfer=demo.get("transfer", "dense"),
         backend=(c.get("sim") or {}).get("backend", "newton"),
         planner=c.get("planner", "offline"),
         num_rigid_keypoints=sparse.get("num_rigid_keypoints", 40),
@@ -72,7 +80,6 @@ def episode_config(cfg) -> EpisodeConfig:
         horizon_frames=loop.get("horizon_frames", 30),
         chunk_frames=loop.get("chunk_frames", 15),
         lift_frames=loop.get("lift_frames", 10),
-        observation=obs.get("mode", "camera"),
         observation_seed=obs.get("seed", 0),
         cameras=dict(obs.get("cameras") or {}),
         tracker=TrackerConfig(**tracker),
@@ -164,13 +171,16 @@ def _save_figures(record, out: Path) -> None:
 
 
 def _print_summary(summary: dict, out: Path) -> None:
-    status = "SUCCESS" if summary["success"] else "FAILURE"
+    status = "SUCCESS" if summary["success"] else f"FAILURE ({summary['failure_module']})"
     tracking = summary.get("tracking_keypoint_error_mean_m")
     print(
         f"{status}: {summary.get('failure') or summary['success_reason']}\n"
-        f"  final c_pos = {summary['final_c_pos_m']:.4f} m, final c_ori = {summary['final_c_ori_deg']:.2f} deg, "
-        f"iterations = {summary['iterations']}, wall time = {summary['wall_time_s']:.1f} s\n"
-        f"  planner = {summary['planner']}, observation = {summary['observation']}"
-        + (f" (keypoint tracking error mean {tracking:.4f} m)" if tracking is not None else "")
-        + f", outputs in {out}"
+        f"  final c_pos = {summary['final_c_pos_m']:.4f} m, final c_ori = {summary['final_c_ori_deg']:.2f} deg "
+        f"(as the agent believes them), iterations = {summary['iterations']}, wall time = "
+        f"{summary['wall_time_s']:.1f} s\n"
+        f"  planner = {summary['planner']}, transfer = {summary['transfer_method']}; keypoint errors against the "
+        f"truth: transfer {summary['transfer_keypoint_error_mean_m']:.4f} m, tracking "
+        f"{float('nan') if tracking is None else tracking:.4f} m, rigid "
+        f"{summary['rigid_keypoint_error_final_m']:.4f} m\n"
+        f"  outputs in {out}"
     )

@@ -165,7 +165,6 @@ def _episode_rules() -> tuple[Rule, ...]:
         Rule("demo.transfer", "transfer", choice("template", "dense")),
         Rule("sim.backend", "backend", choice(*available_backends())),
         Rule("planner", "planner", choice(*PLANNER_CHOICES)),
-        Rule("observation.mode", "observation", choice("camera", "privileged")),
         Rule("observation.seed", "observation_seed", integer(0)),
         Rule("sparse.num_rigid_keypoints", "num_rigid_keypoints", integer(r_lo, r_hi)),
         Rule("sparse.tau", "tau", positive()),
@@ -322,9 +321,9 @@ def _validate_cameras(cameras: Mapping) -> None:
 
 
 def uses_dense_model(config) -> bool:
-    """Whether the episode loads the dense model: the camera observer's dense tracking, or the
-    dense transfer of keypoints to a novel instance."""
-    tracked = config.observation == "camera" and config.tracker.dense != "off"
+    """Whether the episode loads the dense model: the agent's dense tracking, or the dense transfer
+    of keypoints to a novel instance."""
+    tracked = config.tracker.dense != "off"
     transferred = config.transfer == "dense" and config.seed != config.demo_seed
     return tracked or transferred
 
@@ -453,6 +452,7 @@ def validate_task_config(task_name: str, task_config: Mapping | None, check_file
     defaults = dict(get_task(task_name).default_config())
     config = dict(task_config or {})
     deformation = config.pop("initial_deformation", None)
+    mismatch = config.pop("physics_mismatch", None)
     meshes = {k: config.pop(k) for k in MESH_KEYS if k in config}
     subtype = _subtype_check(task_name)
     if subtype is not None and "subtype" in config and not subtype(config["subtype"]):
@@ -462,6 +462,13 @@ def validate_task_config(task_name: str, task_config: Mapping | None, check_file
         if isinstance(deformation, Mapping) and "kind" in deformation and deformation["kind"] not in KINDS:
             raise ConfigError("task_config.initial_deformation.kind", deformation["kind"], choice(*KINDS).allowed)
         _check_tree("task_config.initial_deformation.", deformation, DEFAULT_DEFORMATION)
+    if mismatch is not None:
+        from .world import physics_options
+
+        try:
+            physics_options({"physics_mismatch": mismatch})
+        except ValueError as err:
+            raise ConfigError("task_config.physics_mismatch", mismatch, str(err).split(": ", 1)[-1]) from None
     for key, spec in meshes.items():
         try:
             kind = "rigid" if key == "rigid_mesh" else "deformable"

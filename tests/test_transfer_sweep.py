@@ -29,7 +29,7 @@ class _Fake:
         summary.update(final_c_pos_m=0.01 * config.seed, final_c_ori_deg=1.0, wall_time_s=0.1)
         if not ok:
             summary["failure_module"] = "optimization"
-        return pipeline.EpisodeRecord(summary, *([None] * 9))
+        return pipeline.EpisodeRecord(summary, *([None] * 5))
 
 
 def test_sweep_writes_each_instance_and_resumes(tmp_path, monkeypatch):

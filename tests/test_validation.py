@@ -45,7 +45,7 @@ BAD_OPTIONS = [
     ("planner=gpt", "planner", "'gpt'", "'auto', 'offline', 'vlm'"),
     ("sim.backend=bullet", "sim.backend", "'bullet'", "'mjx', 'newton'"),
     ("demo.transfer=magic", "demo.transfer", "'magic'", "'template', 'dense'"),
-    ("observation.mode=xray", "observation.mode", "'xray'", "'camera', 'privileged'"),
+    ("+observation.mode=privileged", "observation.mode", "'privileged'", "a known option of observation"),
     ("+observation.tracker.dense=on", "observation.tracker.dense", "'on'", "'off', 'report', 'anchor'"),
     ("+optim.stepz=3", "optim.stepz", "3", "a known option of optim"),
     ("+task_config.cell_sise=0.1", "task_config.cell_sise", "0.1", "unknown key 'cell_sise'"),
@@ -55,7 +55,7 @@ BAD_OPTIONS = [
     ("+task_config.bag_yaw_range_deg=[8,-8]", "task_config.bag_yaw_range_deg", "[8, -8]", "low <= high"),
     ("+task_config.subtype=squash", "task_config.subtype", "'squash'", "'badminton', 'table_tennis', 'tennis'"),
     ("+task_config.success.inside_fraction=1.5", "task_config.success.inside_fraction", "1.5", "in [0.0, 1.0]"),
-    ("task_config.initial_deformation.kind=wobble", "task_config.initial_deformation.kind", "'wobble'", "'drop'"),
+    ("+task_config.initial_deformation.kind=wobble", "task_config.initial_deformation.kind", "'wobble'", "'drop'"),
     ("+task_config.initial_deformation.drop_hight=1", "task_config.initial_deformation.drop_hight", "1", "unknown"),
 ]
 
@@ -118,9 +118,7 @@ def test_a_corrupt_dense_checkpoint_fails_before_the_episode(tmp_path):
     assert info.value.option == "dense.checkpoint"
     # the committed checkpoint, selected by path, passes; unused (no dense model) it is not loaded
     runner.validated_episode_config(run_config(f"dense.checkpoint={DEFAULT_CHECKPOINT}"))
-    runner.validated_episode_config(
-        run_config(f"dense.checkpoint={bad}", "observation.mode=privileged", "+observation.tracker.dense=off")
-    )
+    runner.validated_episode_config(run_config(f"dense.checkpoint={bad}", "+observation.tracker.dense=off"))
 
 
 def test_failed_runs_write_summary_with_module_and_message(tmp_path, monkeypatch):
