@@ -46,6 +46,10 @@ DEFAULT_PHYSICS_MISMATCH = {
     "friction": 0.3,
     "particle_mass": 0.3,
 }
+#: The world integrates with this many times the task's substeps per frame: the truth is simulated
+#: more finely than the agent's model, and stays stable across the drawn physics (measured: book seed
+#: 0's demonstration blows up with its draw at 16 substeps, succeeds at 32).
+WORLD_SUBSTEP_FACTOR = 2
 # salt mixed into the instance seed so the physics draw is independent of the shape draw
 _PHYSICS_SALT = 104729
 
@@ -272,6 +276,7 @@ def make_world(task_name: str, task_config: dict, seed: int, backend, cameras, o
     task = get_task(task_name)
     instance = task.build(task_config, seed)
     scene, factors = draw_physics(instance.scene, seed, physics_options(task_config))
+    scene = dataclasses.replace(scene, substeps=scene.substeps * WORLD_SUBSTEP_FACTOR)
     # the initial deformation settles under the instance's own physics
     instance = apply_initial_deformation(dataclasses.replace(instance, scene=scene), backend, task_config)
     return World(task, instance, backend, cameras, observation_seed, factors)
