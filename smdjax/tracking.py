@@ -176,7 +176,7 @@ def _data_term(q, obs, obs_mask, faces, cfg: TrackerConfig):
 def _energy(
     q, prior, obs, obs_mask, visible, anchors, anchor_targets, anchor_weights, model_arrays, cfg: TrackerConfig
 ):
-    faces, edges, rest = model_arrays
+    faces, edges, rest, edge_mask, particle_mask = model_arrays
     data, d2, samples = _data_term(q, obs, obs_mask, faces, cfg)
     # model -> observation: samples on faces the cameras should see (rendered from the prior) must
     # have an observed point nearby; this is what pins the in-plane position (the outline)
@@ -185,12 +185,14 @@ def _energy(
     s2 = jnp.minimum(jnp.sum((samples - obs[back]) ** 2, axis=-1), cfg.outlier_distance**2)
     sample_visible = jnp.repeat(visible, SAMPLE_BARYCENTRIC.shape[0])
     model_term = jnp.sum(sample_visible * s2) / jnp.maximum(jnp.sum(sample_visible), 1.0)
+    # padded edges and particles (mesh-size buckets, see :func:`correct`) are masked out of the means
     lengths = jnp.linalg.norm(q[edges[:, 0]] - q[edges[:, 1]] + 1e-12, axis=-1)
-    edge = jnp.mean(((lengths - rest) / rest) ** 2)
-    prior_term = jnp.mean(jnp.sum((q - prior) ** 2, axis=-1))
+    num_edges = jnp.sum(edge_mask)
+    edge = jnp.sum(edge_mask * ((lengths - rest) / rest) ** 2) / num_edges
+    prior_term = jnp.sum(particle_mask * jnp.sum((q - prior) ** 2, axis=-1)) / jnp.sum(particle_mask)
     anchor = jnp.sum(anchor_weights * jnp.sum((q[anchors] - anchor_targets) ** 2, axis=-1))
     # edge strain is dimensionless: scale it by a squared length so all terms are in m^2
-    scale2 = jnp.mean(rest) ** 2
+    scale2 = (jnp.sum(edge_mask * rest) / num_edges) ** 2
     total = (
         cfg.w_data * data
         + cfg.w_model * model_term
@@ -223,6 +225,39 @@ def _correct(prior, obs, obs_mask, visible, anchors, anchor_targets, anchor_weig
     (q, _), values = jax.lax.scan(step, (prior, opt.init(prior)), None, length=cfg.iterations)
     final, data = energy(q)
     return q, values[0], final, data
+
+
+#: Particle, face and edge counts of the compiled registration are padded up to multiples of this,
+#: so cloth models of similar sizes (the instances of a sweep) share one compiled program.
+MESH_BUCKET = 64
+
+
+def _bucket(n: int) -> int:
+    return MESH_BUCKET * max(1, -(-int(n) // MESH_BUCKET))
+
+
+def _padded_model(prior_positions: np.ndarray, model: ClothModel, visible: np.ndarray):
+    """The registration's mesh arrays padded to :data:`MESH_BUCKET` multiples: ``(prior (P', 3),
+    visible (F',), (faces (F', 3), edges (E', 2), rest (E',), edge_mask (E',), particle_mask (P',)))``.
+    Padded particles sit at the origin and belong to nothing; padded faces repeat face 0 (their
+    samples duplicate its own) and are invisible; padded edges join particle 0 to itself, masked out."""
+    p, f, e = prior_positions.shape[0], model.faces.shape[0], model.edges.shape[0]
+    prior = np.zeros((_bucket(p), 3), np.float32)
+    prior[:p] = prior_positions
+    faces = np.repeat(np.asarray(model.faces[:1], np.int32), _bucket(f), axis=0)
+    faces[:f] = model.faces
+    vis = np.zeros(_bucket(f), np.float32)
+    vis[:f] = visible
+    edges = np.zeros((_bucket(e), 2), np.int32)
+    edges[:e] = model.edges
+    rest = np.ones(_bucket(e), np.float32)
+    rest[:e] = model.rest_lengths
+    edge_mask = np.zeros(_bucket(e), np.float32)
+    edge_mask[:e] = 1.0
+    particle_mask = np.zeros(_bucket(p), np.float32)
+    particle_mask[:p] = 1.0
+    arrays = tuple(jnp.asarray(a) for a in (faces, edges, rest, edge_mask, particle_mask))
+    return jnp.asarray(prior), jnp.asarray(vis), arrays
 
 
 def anchor_capacity(num_anchors: int) -> int:
@@ -291,15 +326,18 @@ def correct(
         raise ValueError(f"visible_faces must have shape ({model.faces.shape[0]},), got {visible_faces.shape}")
     # the compiled registration depends on the energy's options only: one program for every caller
     config = dataclasses.replace(config, dense="off", w_dense=0.0)
+    prior_positions = np.asarray(prior_positions, np.float32)
+    num_particles = prior_positions.shape[0]
+    prior, visible, model_arrays = _padded_model(prior_positions, model, visible_faces)
     args = (
-        jnp.asarray(prior_positions, jnp.float32),
+        prior,
         jnp.asarray(padded),
         jnp.asarray(mask),
-        jnp.asarray(visible_faces, jnp.float32),
+        visible,
         jnp.asarray(padded_anchors),
         jnp.asarray(padded_targets),
         jnp.asarray(padded_weights),
-        (jnp.asarray(model.faces), jnp.asarray(model.edges), jnp.asarray(model.rest_lengths)),
+        model_arrays,
     )
     e0, data_prior = _prior_energy(*args, config)
     prior_distance = float(np.sqrt(max(float(data_prior), 0.0)))
@@ -317,7 +355,7 @@ def correct(
             prediction_accepted=True,
         )
     q, e0, e1, data = _correct(*args, config)
-    q = np.asarray(q)
+    q = np.asarray(q)[:num_particles]
     if not np.all(np.isfinite(q)):
         raise TrackingError("state estimate is not finite (diverged); lower tracker.learning_rate")
     return Correction(

@@ -137,7 +137,8 @@ def test_initial_deformation_is_seeded_and_validated():
 
 
 def _registration_args(scene, model, prior, pts, anchors, targets, weights):
-    """The arguments of the compiled registration as :func:`tracking.correct` builds them, anchors unpadded."""
+    """The arguments of the compiled registration as :func:`tracking.correct` builds them, but with
+    neither the anchors nor the mesh padded (all edges and particles real)."""
     import jax.numpy as jnp
 
     cap = tracking.TrackerConfig().max_points
@@ -153,11 +154,14 @@ def _registration_args(scene, model, prior, pts, anchors, targets, weights):
         jnp.asarray(anchors, jnp.int32),
         jnp.asarray(targets, jnp.float32),
         jnp.asarray(weights, jnp.float32),
-        (jnp.asarray(model.faces), jnp.asarray(model.edges), jnp.asarray(model.rest_lengths)),
-    )
+        (
+            jnp.asarray(model.faces), jnp.asarray(model.edges), jnp.asarray(model.rest_lengths),
+            jnp.ones(model.edges.shape[0], jnp.float32), jnp.ones(prior.shape[0], jnp.float32),
+        ),
+    )  # fmt: skip
 
 
-def test_padded_anchors_give_the_unpadded_registration_and_compile_once():
+def test_padded_anchors_and_mesh_give_the_unpadded_registration_and_compile_once():
     scene = tiny_scene(grasp=False)
     truth = scene.initial_positions()
     prior = truth.copy()
@@ -170,7 +174,8 @@ def test_padded_anchors_give_the_unpadded_registration_and_compile_once():
     cfg = tracking.TrackerConfig()
     c = tracking.correct(prior, pts, model, cfg, anchors=anchors, anchor_targets=targets, anchor_weights=weights)
     assert not c.prediction_accepted
-    # the same registration with the anchors as given (3 rows, not padded to 8 zero-weight rows)
+    # the same registration with the anchors as given (3 rows, not padded to 8 zero-weight rows) and
+    # the mesh as it is (not padded to the next multiple of tracking.MESH_BUCKET)
     q, e0, e1, _ = tracking._correct(
         *_registration_args(scene, model, prior, pts, anchors, targets, weights), cfg
     )  # fmt: skip
