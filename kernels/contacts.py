@@ -10,7 +10,11 @@ kernels Warp generates give exact gradients.
 
 Layout: ``B`` worlds of ``P`` particles each, stored contiguously (world ``w`` owns particles
 ``[w P, (w + 1) P)``). Poses are ``wp.transform`` (p, q xyzw), one per world per frame boundary:
-``poses[w * (F + 1) + f]``.
+``poses[w * (F + 1) + f]``. Worlds may differ (heterogeneous batches): every physical parameter is
+read per world (``contact[w]`` = ``(ke, kd, mu, kf)``, ``ground_height[w]``, ``grasp_gains[w]``), each
+world has its own rows of rigid primitives (``capsules[w * C + c]``, the first ``capsule_count[w]``
+real), and a world with fewer particles than ``P`` is padded with particles of radius 0 that every
+contact kernel skips (Newton does not integrate them: they are inactive).
 """
 
 from __future__ import annotations
@@ -116,17 +120,15 @@ def add_rigid_contact(
     pose_b: wp.transform,
     pose: wp.transform,
     frame_dt: float,
-    ke: float,
-    kd: float,
-    mu: float,
-    kf: float,
+    c: wp.vec4,
 ):
-    """Add the penalty force of a particle penetrating the kinematic body (body-frame normal n_body)."""
+    """Add the penalty force of a particle penetrating the kinematic body (body-frame normal n_body);
+    ``c`` = ``(ke, kd, mu, kf)``."""
     if penetration > 0.0:
         # velocity of the body point under the particle, from the frame's pose change
         body_vel = (wp.transform_point(pose_b, x_body) - wp.transform_point(pose_a, x_body)) / frame_dt
         normal = wp.quat_rotate(wp.transform_get_rotation(pose), n_body)
-        wp.atomic_add(particle_f, tid, penalty_force(penetration, normal, v - body_vel, ke, kd, mu, kf))
+        wp.atomic_add(particle_f, tid, penalty_force(penetration, normal, v - body_vel, c[0], c[1], c[2], c[3]))
 
 
 @wp.kernel
@@ -134,19 +136,23 @@ def ground_contact(
     particle_q: wp.array[wp.vec3],
     particle_qd: wp.array[wp.vec3],
     particle_radius: wp.array[float],
-    ground_height: float,
-    ke: float,
-    kd: float,
-    mu: float,
-    kf: float,
+    particles_per_world: int,
+    ground_height: wp.array[float],
+    contact: wp.array[wp.vec4],
     particle_f: wp.array[wp.vec3],
 ):
-    """Penalty contact of every particle with the static table plane z = ground_height."""
+    """Penalty contact of every particle with its world's static table plane z = ground_height[w]."""
     tid = wp.tid()
+    radius = particle_radius[tid]
+    if radius <= 0.0:
+        return
+    world = tid / particles_per_world
     x = particle_q[tid]
-    pen = ground_height + particle_radius[tid] - x[2]
+    pen = ground_height[world] + radius - x[2]
     if pen > 0.0:
-        wp.atomic_add(particle_f, tid, penalty_force(pen, wp.vec3(0.0, 0.0, 1.0), particle_qd[tid], ke, kd, mu, kf))
+        c = contact[world]
+        up = wp.vec3(0.0, 0.0, 1.0)
+        wp.atomic_add(particle_f, tid, penalty_force(pen, up, particle_qd[tid], c[0], c[1], c[2], c[3]))
 
 
 # Rigid contacts are launched on a 2D grid (particle, primitive) so no kernel has a loop:
@@ -158,20 +164,23 @@ def capsule_contact(
     particle_radius: wp.array[float],
     poses: wp.array[wp.transform],
     capsules: wp.array2d[float],
+    capsule_count: wp.array[int],
+    max_capsules: int,
     particles_per_world: int,
     frames_plus_one: int,
     frame: int,
     alpha: float,
     frame_dt: float,
-    ke: float,
-    kd: float,
-    mu: float,
-    kf: float,
+    contact: wp.array[wp.vec4],
     particle_f: wp.array[wp.vec3],
 ):
-    """Penalty contact between particles and one capsule of the kinematic body (per thread pair)."""
-    tid, c = wp.tid()
+    """Penalty contact between particles and one capsule of their world's kinematic body (per thread pair)."""
+    tid, i = wp.tid()
     world = tid / particles_per_world
+    radius = particle_radius[tid]
+    if i >= capsule_count[world] or radius <= 0.0:
+        return
+    c = world * max_capsules + i
     x = particle_q[tid]
     pose_a, pose_b, pose = body_pose_at(poses, world, frames_plus_one, frame, alpha)
     x_body = wp.transform_point(wp.transform_inverse(pose), x)
@@ -181,7 +190,7 @@ def capsule_contact(
     add_rigid_contact(
         particle_f,
         tid,
-        particle_radius[tid] - dist,
+        radius - dist,
         n_body,
         x_body,
         particle_qd[tid],
@@ -189,10 +198,7 @@ def capsule_contact(
         pose_b,
         pose,
         frame_dt,
-        ke,
-        kd,
-        mu,
-        kf,
+        contact[world],
     )
 
 
@@ -203,20 +209,23 @@ def box_contact(
     particle_radius: wp.array[float],
     poses: wp.array[wp.transform],
     boxes: wp.array2d[float],
+    box_count: wp.array[int],
+    max_boxes: int,
     particles_per_world: int,
     frames_plus_one: int,
     frame: int,
     alpha: float,
     frame_dt: float,
-    ke: float,
-    kd: float,
-    mu: float,
-    kf: float,
+    contact: wp.array[wp.vec4],
     particle_f: wp.array[wp.vec3],
 ):
-    """Penalty contact between particles and one box of the kinematic body (per thread pair)."""
-    tid, k = wp.tid()
+    """Penalty contact between particles and one box of their world's kinematic body (per thread pair)."""
+    tid, i = wp.tid()
     world = tid / particles_per_world
+    radius = particle_radius[tid]
+    if i >= box_count[world] or radius <= 0.0:
+        return
+    k = world * max_boxes + i
     x = particle_q[tid]
     pose_a, pose_b, pose = body_pose_at(poses, world, frames_plus_one, frame, alpha)
     x_body = wp.transform_point(wp.transform_inverse(pose), x)
@@ -227,7 +236,7 @@ def box_contact(
     add_rigid_contact(
         particle_f,
         tid,
-        particle_radius[tid] - dist,
+        radius - dist,
         n_body,
         x_body,
         particle_qd[tid],
@@ -235,10 +244,7 @@ def box_contact(
         pose_b,
         pose,
         frame_dt,
-        ke,
-        kd,
-        mu,
-        kf,
+        contact[world],
     )
 
 
@@ -253,15 +259,23 @@ def grasp_springs(
     frames_plus_one: int,
     frame: int,
     alpha: float,
-    ke: float,
-    kd: float,
+    grasp_gains: wp.array[wp.vec2],
     particle_f: wp.array[wp.vec3],
 ):
-    """Robot A's grip: a spring-damper (scaled by the hold weight) from each held particle to its target."""
+    """Robot A's grip: a spring-damper (scaled by the hold weight) from each held particle to its target.
+
+    ``grasp_index[w * G + g]`` is the particle (within world ``w``) of grasp row ``g``, -1 for a padding
+    row; ``grasp_gains[w]`` = ``(ke [N/m], kd [N s/m])``.
+    """
     tid = wp.tid()
     world = tid / grasps_per_world
     g = tid - world * grasps_per_world
-    p = world * particles_per_world + grasp_index[g]
+    local = grasp_index[tid]
+    if local < 0:
+        return
+    p = world * particles_per_world + local
+    ke = grasp_gains[world][0]
+    kd = grasp_gains[world][1]
     ta = targets[(world * frames_plus_one + frame) * grasps_per_world + g]
     tb = targets[(world * frames_plus_one + frame + 1) * grasps_per_world + g]
     t = ta * (1.0 - alpha) + tb * alpha
@@ -309,22 +323,23 @@ def world_particle_contact(
     particle_q: wp.array[wp.vec3],
     particle_qd: wp.array[wp.vec3],
     particle_radius: wp.array[float],
+    pair_contact: wp.array[int],
     particles_per_world: int,
-    ke: float,
-    kd: float,
-    mu: float,
-    kf: float,
+    contact: wp.array[wp.vec4],
     particle_f: wp.array[wp.vec3],
 ):
-    """Penalty contact between every pair of particles of one world (pair (i, k), i < k, once)."""
+    """Penalty contact between every pair of particles of one world (pair (i, k), i < k, once) whose
+    ``pair_contact`` flags are both set (worlds without loose pieces and padding particles have 0)."""
     i, j = wp.tid()
-    k = (i // particles_per_world) * particles_per_world + j
-    if k <= i:
+    world = i // particles_per_world
+    k = world * particles_per_world + j
+    if k <= i or pair_contact[i] == 0 or pair_contact[k] == 0:
         return
     n = particle_q[i] - particle_q[k]
     d = wp.length(n)
     c = d - particle_radius[i] - particle_radius[k]
     if c <= 0.0 and d > 1.0e-9:
-        f = particle_pair_force(n / d, particle_qd[i] - particle_qd[k], c, ke, kd, kf, mu)
+        p = contact[world]
+        f = particle_pair_force(n / d, particle_qd[i] - particle_qd[k], c, p[0], p[1], p[3], p[2])
         wp.atomic_add(particle_f, i, f)
         wp.atomic_sub(particle_f, k, f)

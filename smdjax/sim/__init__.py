@@ -8,7 +8,18 @@ from __future__ import annotations
 
 import importlib
 
-from .base import Backend, ClothSpec, RigidSpec, Rollout, SceneSpec, SimState, SimulationError
+from .base import (
+    Backend,
+    BatchedBackend,
+    BatchedRollout,
+    BatchLayout,
+    ClothSpec,
+    RigidSpec,
+    Rollout,
+    SceneSpec,
+    SimState,
+    SimulationError,
+)
 
 _BACKENDS = {"newton": "smdjax.sim.newton", "mjx": "smdjax.sim.mjx"}
 
@@ -27,6 +38,9 @@ def get_backend(name: str, **options) -> Backend:
 
 __all__ = [
     "Backend",
+    "BatchLayout",
+    "BatchedBackend",
+    "BatchedRollout",
     "ClothSpec",
     "RigidSpec",
     "Rollout",

@@ -20,11 +20,18 @@ Shapes (``B`` worlds, ``P`` particles, ``F`` frames, ``G`` grasped particles):
   a hold weight in ``[0, 1]`` (1 = held by the gripper, 0 = released).
 * ``particle_trajectory``: ``(B, F + 1, P, 3)`` [m], the particle positions at frame boundaries
   (index 0 is the input state).
+
+Heterogeneous batches (:class:`BatchLayout`, :class:`BatchedRollout`): ``B`` *different* scenes (meshes,
+rigid bodies, grasp sets, physics, initial states) as the ``B`` worlds of one rollout. Arrays are
+padded to the largest world: ``P = max_particles``, ``G = max_grasps``; ``particle_mask (B, P)`` and
+``grasp_mask (B, G)`` say which entries are real. Padding particles never move and touch nothing;
+padding grasp rows hold nothing whatever their weight.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
 import jax
@@ -168,6 +175,103 @@ class SceneSpec:
         return self.frame_dt / self.substeps
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class BatchLayout:
+    """How ``B`` scenes share the padded arrays of one batched rollout.
+
+    Worlds advance in lockstep, so every scene must have the same ``frame_dt`` and ``substeps``;
+    everything else may differ. World ``b`` owns particles ``[0, particle_counts[b])`` of its row
+    (cloth then loose, as in :meth:`SceneSpec.initial_positions`) and grasp rows
+    ``[0, grasp_counts[b])`` (in the order of its ``grasp_indices``).
+
+    Attributes:
+      scenes: the ``B`` scenes, one per world.
+    """
+
+    scenes: tuple[SceneSpec, ...]
+
+    def __post_init__(self):
+        scenes = tuple(self.scenes)
+        object.__setattr__(self, "scenes", scenes)
+        if not scenes:
+            raise ValueError("a batch needs at least one scene")
+        for name in ("frame_dt", "substeps"):
+            values = sorted({getattr(s, name) for s in scenes})
+            if len(values) > 1:
+                raise ValueError(f"all scenes of a batch must share {name} (worlds advance in lockstep), got {values}")
+
+    @property
+    def num_worlds(self) -> int:
+        return len(self.scenes)
+
+    @property
+    def particle_counts(self) -> np.ndarray:
+        """``(B,)`` int: real particles of each world."""
+        return np.array([s.num_particles for s in self.scenes], np.int64)
+
+    @property
+    def grasp_counts(self) -> np.ndarray:
+        """``(B,)`` int: grasped particles of each world."""
+        return np.array([np.asarray(s.grasp_indices).shape[0] for s in self.scenes], np.int64)
+
+    @property
+    def max_particles(self) -> int:
+        return int(self.particle_counts.max())
+
+    @property
+    def max_grasps(self) -> int:
+        return int(self.grasp_counts.max())
+
+    @property
+    def homogeneous(self) -> bool:
+        """All worlds are the same scene object (copies)."""
+        return all(s is self.scenes[0] for s in self.scenes)
+
+    @property
+    def particle_mask(self) -> np.ndarray:
+        """``(B, P)`` bool: real particles."""
+        return np.arange(self.max_particles)[None, :] < self.particle_counts[:, None]
+
+    @property
+    def grasp_mask(self) -> np.ndarray:
+        """``(B, G)`` bool: real grasp rows."""
+        return np.arange(self.max_grasps)[None, :] < self.grasp_counts[:, None]
+
+    def pad_particles(self, per_world: Sequence[np.ndarray]) -> np.ndarray:
+        """``B`` arrays ``(P_b, 3)`` -> ``(B, P, 3)`` float32, zeros in the padding."""
+        return _pad_rows(per_world, self.particle_counts, self.max_particles, "particle array", axis=0)
+
+    def pad_grasp_targets(self, per_world: Sequence[np.ndarray]) -> np.ndarray:
+        """``B`` arrays ``(F + 1, G_b, 4)`` -> ``(B, F + 1, G, 4)`` float32, weight 0 in the padding."""
+        return _pad_rows(per_world, self.grasp_counts, self.max_grasps, "grasp targets", axis=1)
+
+    def unpad_particles(self, array, world: int):
+        """World ``world``'s real particles of ``array (B, ..., P, 3)``: ``(..., P_b, 3)``."""
+        return array[world, ..., : int(self.particle_counts[world]), :]
+
+    def initial_positions(self) -> np.ndarray:
+        """``(B, P, 3)`` [m]: each scene's :meth:`SceneSpec.initial_positions`, zeros in the padding."""
+        return self.pad_particles([s.initial_positions() for s in self.scenes])
+
+
+def _pad_rows(per_world: Sequence[np.ndarray], counts: np.ndarray, size: int, what: str, axis: int) -> np.ndarray:
+    if len(per_world) != len(counts):
+        raise ValueError(f"{what}: expected one array per world ({len(counts)}), got {len(per_world)}")
+    first = np.asarray(per_world[0])
+    shape = list(first.shape)
+    shape[axis] = size
+    out = np.zeros((len(counts), *shape), np.float32)
+    for b, (a, n) in enumerate(zip(per_world, counts)):
+        a = np.asarray(a, np.float32)
+        want = list(first.shape)
+        want[axis] = int(n)
+        if list(a.shape) != want:
+            raise ValueError(f"{what} of world {b} has shape {a.shape}, expected {tuple(want)}")
+        index = (b,) + (slice(None),) * axis + (slice(0, int(n)),)
+        out[index] = a
+    return out
+
+
 @runtime_checkable
 class Rollout(Protocol):
     """A differentiable, batched rollout of one scene (see module docstring for shapes)."""
@@ -191,3 +295,29 @@ class Backend(Protocol):
 
     def make_rollout(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> Rollout:
         """Build (and compile) a rollout for ``num_worlds`` copies of ``scene``."""
+
+
+@runtime_checkable
+class BatchedRollout(Protocol):
+    """A differentiable rollout of ``B`` different scenes as ``B`` worlds (padded arrays, see
+    :class:`BatchLayout`); called exactly like :class:`Rollout`."""
+
+    layout: BatchLayout
+    num_frames: int
+
+    @property
+    def num_worlds(self) -> int: ...
+
+    def initial_state(self) -> SimState:
+        """Each scene's initial state, padded: ``(B, P, 3)``."""
+
+    def __call__(self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array) -> tuple[SimState, jax.Array]:
+        """Run ``num_frames`` frames; returns ``(final_state, particle_trajectory (B, F + 1, P, 3))``."""
+
+
+@runtime_checkable
+class BatchedBackend(Protocol):
+    """A backend that also runs heterogeneous batches."""
+
+    def make_batched_rollout(self, scenes: Sequence[SceneSpec], num_frames: int) -> BatchedRollout:
+        """Build (and compile) one rollout whose world ``b`` simulates ``scenes[b]``."""

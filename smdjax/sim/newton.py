@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import threading
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +28,7 @@ import numpy as np
 import warp as wp
 
 from ..kernels import contacts as contact_kernels
-from .base import SceneSpec, SimState, SimulationError
+from .base import BatchLayout, SceneSpec, SimState, SimulationError
 
 # Seam springs are much stiffer than the cloth so stitched layers stay together.
 _SEAM_STIFFNESS_FACTOR = 4.0
@@ -44,7 +45,9 @@ def _device_for_jax() -> str:
     return "cpu"
 
 
-def _build_model(scene: SceneSpec, num_worlds: int, device: str) -> newton.Model:
+def _world_builder(scene: SceneSpec, num_particles: int) -> newton.ModelBuilder:
+    """One world: the scene's cloth, seams and loose particles, padded to ``num_particles`` particles
+    by inactive zero-mass, zero-radius particles (Newton keeps them in place; every contact skips them)."""
     cloth = scene.cloth
     world = newton.ModelBuilder(gravity=(0.0, 0.0, -scene.gravity))
     vertices = np.asarray(cloth.vertices, np.float32)
@@ -82,19 +85,39 @@ def _build_model(scene: SceneSpec, num_worlds: int, device: str) -> newton.Model
         )
     for p in np.asarray(scene.loose_particles, np.float32).reshape(-1, 3):
         world.add_particle(wp.vec3(*p), wp.vec3(0.0, 0.0, 0.0), scene.loose_mass, scene.loose_radius)
-    builder = newton.ModelBuilder(gravity=(0.0, 0.0, -scene.gravity))
-    builder.replicate(world, num_worlds)
+    for _ in range(num_particles - scene.num_particles):
+        world.add_particle(wp.vec3(0.0, 0.0, 0.0), wp.vec3(0.0, 0.0, 0.0), 0.0, 0.0, flags=0)
+    return world
+
+
+def _particle_masses(layout: BatchLayout) -> np.ndarray:
+    """``(B * P,)`` [kg]: each world's uniform cloth mass, its loose mass, 0 for padding."""
+    mass = np.zeros((layout.num_worlds, layout.max_particles), np.float32)
+    for b, scene in enumerate(layout.scenes):
+        n_cloth = scene.cloth.num_particles
+        mass[b, :n_cloth] = scene.cloth.particle_mass
+        mass[b, n_cloth : scene.num_particles] = scene.loose_mass
+    return mass.reshape(-1)
+
+
+def _build_model(layout: BatchLayout, device: str) -> newton.Model:
+    scenes = layout.scenes
+    builder = newton.ModelBuilder(gravity=(0.0, 0.0, -scenes[0].gravity))
+    if layout.homogeneous:
+        builder.replicate(_world_builder(scenes[0], layout.max_particles), layout.num_worlds)
+    else:
+        worlds: dict[int, newton.ModelBuilder] = {}  # one builder per distinct scene object
+        for scene in scenes:
+            if id(scene) not in worlds:
+                worlds[id(scene)] = _world_builder(scene, layout.max_particles)
+            builder.add_world(worlds[id(scene)])  # a world's own gravity comes with it
     model = builder.finalize(device=device, requires_grad=True)
     # Uniform particle masses: Newton's area-weighted masses make boundary particles several times
     # lighter, which breaks the stability margin of contact springs (k dt^2 / m) on exactly those
     # particles; the forward pass survives (force clamps) but reverse-mode gradients explode.
-    mass = np.full(model.particle_count, cloth.particle_mass, np.float32)
-    if scene.loose_particles.shape[0]:
-        per_world = scene.num_particles
-        loose = (np.arange(model.particle_count) % per_world) >= cloth.num_particles
-        mass[loose] = scene.loose_mass
+    mass = _particle_masses(layout)
     model.particle_mass.assign(mass)
-    model.particle_inv_mass.assign(1.0 / mass)
+    model.particle_inv_mass.assign(np.divide(1.0, mass, out=np.zeros_like(mass), where=mass > 0))
     # Newton's hash-grid particle contact pairs particles across worlds (identical copies at distance
     # 0 give NaN normals with B > 1) and its defaults explode with gram-scale pieces; scenes with loose
     # pieces use kernels.contacts.world_particle_contact instead (same force law, per world, the scene's
@@ -103,40 +126,111 @@ def _build_model(scene: SceneSpec, num_worlds: int, device: str) -> newton.Model
     return model
 
 
+@dataclasses.dataclass(frozen=True)
+class _WorldTables:
+    """Per-world parameters of the contact kernels, as numpy arrays (``B`` worlds).
+
+    contact ``(B, 4)`` ``(ke [N/m], kd [N s/m], mu, kf [N s/m])``; ground_height ``(B,)`` [m];
+    grasp_gains ``(B, 2)`` ``(ke [N/m], kd [N s/m])``; grasp_index ``(B * G,)`` particle of each grasp
+    row, -1 for padding; capsules ``(B * C, 7)`` and boxes ``(B * K, 10)`` body-frame primitives with
+    their counts ``(B,)``; pair_contact ``(B * P,)`` 1 for particles in particle-particle contact.
+    """
+
+    contact: np.ndarray
+    ground_height: np.ndarray
+    grasp_gains: np.ndarray
+    grasp_index: np.ndarray
+    capsules: np.ndarray
+    capsule_count: np.ndarray
+    boxes: np.ndarray
+    box_count: np.ndarray
+    pair_contact: np.ndarray
+
+    @staticmethod
+    def from_layout(layout: BatchLayout) -> _WorldTables:
+        scenes = layout.scenes
+        contact = np.array(
+            [[s.contact_stiffness, s.contact_damping, s.friction, s.friction_stiffness] for s in scenes], np.float32
+        )
+        gains = np.array(
+            [[s.grasp_stiffness, 2.0 * np.sqrt(s.grasp_stiffness * s.cloth.particle_mass)] for s in scenes], np.float32
+        )
+        grasp_index = np.full((layout.num_worlds, layout.max_grasps), -1, np.int32)
+        pair_contact = np.zeros((layout.num_worlds, layout.max_particles), np.int32)
+        for b, s in enumerate(scenes):
+            g = np.asarray(s.grasp_indices, np.int32).reshape(-1)
+            if g.size and (g.min() < 0 or g.max() >= s.num_particles):
+                raise ValueError(f"scene {b}: grasp_indices must lie in [0, {s.num_particles}), got {g.tolist()}")
+            grasp_index[b, : g.size] = g
+            if s.loose_particles.shape[0]:
+                pair_contact[b, : s.num_particles] = 1
+        capsules, capsule_count = _stack_primitives([s.rigid.capsules for s in scenes], contact_kernels.CAPSULE_ROW)
+        boxes, box_count = _stack_primitives([s.rigid.boxes for s in scenes], contact_kernels.BOX_ROW)
+        return _WorldTables(
+            contact=contact,
+            ground_height=np.array([s.ground_height for s in scenes], np.float32),
+            grasp_gains=gains,
+            grasp_index=grasp_index.reshape(-1),
+            capsules=capsules,
+            capsule_count=capsule_count,
+            boxes=boxes,
+            box_count=box_count,
+            pair_contact=pair_contact.reshape(-1),
+        )
+
+
+def _stack_primitives(per_world: list[np.ndarray], row: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of every world padded to the largest count: ``((B * max(count, 1), row), counts (B,))``."""
+    rows = [np.asarray(a, np.float32).reshape(-1, row) for a in per_world]
+    counts = np.array([r.shape[0] for r in rows], np.int32)
+    width = max(int(counts.max()), 1)  # Warp needs non-empty arrays; the counts say which rows are real
+    out = np.zeros((len(rows), width, row), np.float32)
+    for b, r in enumerate(rows):
+        out[b, : r.shape[0]] = r
+    return out.reshape(-1, row), counts
+
+
 class _WarpRollout:
     """Owns the Warp model, the states of every substep, the tape and the captured graphs."""
 
-    def __init__(self, scene: SceneSpec, num_worlds: int, num_frames: int, device: str, capture: bool):
-        self.scene = scene
-        self.num_worlds = num_worlds
+    def __init__(self, layout: BatchLayout, num_frames: int, device: str, capture: bool):
+        self.layout = layout
+        self.num_worlds = layout.num_worlds
         self.num_frames = num_frames
+        self.substeps = layout.scenes[0].substeps
+        self.frame_dt = layout.scenes[0].frame_dt
         self.device = device
         self.lock = threading.Lock()
         with wp.ScopedDevice(device):
-            self.model = _build_model(scene, num_worlds, device)
-            self.particles_per_world = scene.num_particles
-            if self.model.particle_count != num_worlds * self.particles_per_world:
+            self.model = _build_model(layout, device)
+            self.particles_per_world = layout.max_particles
+            if self.model.particle_count != self.num_worlds * self.particles_per_world:
                 raise RuntimeError("Newton reordered particles across worlds; the backend relies on blocks")
             self.solver = newton.solvers.SolverSemiImplicit(self.model, enable_tri_contact=False)
             self.control = self.model.control()
-            steps = num_frames * scene.substeps
+            steps = num_frames * self.substeps
             self.states = [self.model.state(requires_grad=True) for _ in range(steps + 1)]
             f1 = num_frames + 1
-            grasps = int(np.asarray(scene.grasp_indices).shape[0])
-            self.num_grasps = grasps
-            self.poses = wp.zeros(num_worlds * f1, dtype=wp.transform, requires_grad=True)
-            self.targets = wp.zeros(max(num_worlds * f1 * grasps, 1), dtype=wp.vec4, requires_grad=True)
-            self.grasp_index = wp.array(np.asarray(scene.grasp_indices, np.int32).reshape(-1), dtype=int)
-            self.trajectory = wp.zeros(num_worlds * f1 * self.particles_per_world, dtype=wp.vec3, requires_grad=True)
+            self.num_grasps = layout.max_grasps
+            self.poses = wp.zeros(self.num_worlds * f1, dtype=wp.transform, requires_grad=True)
+            self.targets = wp.zeros(max(self.num_worlds * f1 * self.num_grasps, 1), dtype=wp.vec4, requires_grad=True)
+            n_frames_total = self.num_worlds * f1 * self.particles_per_world
+            self.trajectory = wp.zeros(n_frames_total, dtype=wp.vec3, requires_grad=True)
             self.trajectory_seed = wp.zeros_like(self.trajectory)
-            self.final_qd_seed = wp.zeros(num_worlds * self.particles_per_world, dtype=wp.vec3)
-            rigid = scene.rigid
-            capsules = np.asarray(rigid.capsules, np.float32).reshape(-1, contact_kernels.CAPSULE_ROW)
-            boxes = np.asarray(rigid.boxes, np.float32).reshape(-1, contact_kernels.BOX_ROW)
-            self.num_capsules, self.num_boxes = capsules.shape[0], boxes.shape[0]
-            # Warp needs non-empty arrays; the counts say how many rows are real.
-            self.capsules = wp.array(capsules if len(capsules) else np.zeros((1, 7), np.float32), dtype=float)
-            self.boxes = wp.array(boxes if len(boxes) else np.zeros((1, 10), np.float32), dtype=float)
+            self.final_qd_seed = wp.zeros(self.num_worlds * self.particles_per_world, dtype=wp.vec3)
+            tables = _WorldTables.from_layout(layout)
+            self.contact = wp.array(tables.contact, dtype=wp.vec4)
+            self.ground_height = wp.array(tables.ground_height, dtype=float)
+            self.grasp_gains = wp.array(tables.grasp_gains, dtype=wp.vec2)
+            self.grasp_index = wp.array(tables.grasp_index if tables.grasp_index.size else np.full(1, -1), dtype=int)
+            self.capsules = wp.array(tables.capsules, dtype=float)
+            self.capsule_count = wp.array(tables.capsule_count, dtype=int)
+            self.boxes = wp.array(tables.boxes, dtype=float)
+            self.box_count = wp.array(tables.box_count, dtype=int)
+            self.max_capsules = int(tables.capsule_count.max())
+            self.max_boxes = int(tables.box_count.max())
+            self.pair_contact = wp.array(tables.pair_contact, dtype=int)
+            self.any_pair_contact = bool(tables.pair_contact.any())
             self.tape = wp.Tape()
             self.capture = capture
             self.forward_graph = None
@@ -155,11 +249,10 @@ class _WarpRollout:
 
     # -- launches (recorded once on the tape, then replayed through graphs) ------------------
     def _substep(self, s: int, frame: int, alpha: float):
-        scene = self.scene
         state_in, state_out = self.states[s], self.states[s + 1]
         state_in.clear_forces()
         n = self.model.particle_count
-        contact = (scene.contact_stiffness, scene.contact_damping, scene.friction, scene.friction_stiffness)
+        ppw = self.particles_per_world
         wp.launch(
             contact_kernels.ground_contact,
             dim=n,
@@ -167,45 +260,49 @@ class _WarpRollout:
                 state_in.particle_q,
                 state_in.particle_qd,
                 self.model.particle_radius,
-                scene.ground_height,
-                *contact,
+                ppw,
+                self.ground_height,
+                self.contact,
             ],
             outputs=[state_in.particle_f],
         )
-        for kernel, prims, count in (
-            (contact_kernels.capsule_contact, self.capsules, self.num_capsules),
-            (contact_kernels.box_contact, self.boxes, self.num_boxes),
+        for kernel, prims, counts, width in (
+            (contact_kernels.capsule_contact, self.capsules, self.capsule_count, self.max_capsules),
+            (contact_kernels.box_contact, self.boxes, self.box_count, self.max_boxes),
         ):
-            if count == 0:
+            if width == 0:
                 continue
             wp.launch(
                 kernel,
-                dim=(n, count),
+                dim=(n, width),
                 inputs=[
                     state_in.particle_q,
                     state_in.particle_qd,
                     self.model.particle_radius,
                     self.poses,
                     prims,
-                    self.particles_per_world,
+                    counts,
+                    width,
+                    ppw,
                     self.num_frames + 1,
                     frame,
                     alpha,
-                    scene.frame_dt,
-                    *contact,
+                    self.frame_dt,
+                    self.contact,
                 ],
                 outputs=[state_in.particle_f],
             )
-        if scene.loose_particles.shape[0]:
+        if self.any_pair_contact:
             wp.launch(
                 contact_kernels.world_particle_contact,
-                dim=(n, self.particles_per_world),
+                dim=(n, ppw),
                 inputs=[
                     state_in.particle_q,
                     state_in.particle_qd,
                     self.model.particle_radius,
-                    self.particles_per_world,
-                    *contact,
+                    self.pair_contact,
+                    ppw,
+                    self.contact,
                 ],
                 outputs=[state_in.particle_f],
             )
@@ -219,23 +316,22 @@ class _WarpRollout:
                     self.grasp_index,
                     self.targets,
                     self.num_grasps,
-                    self.particles_per_world,
+                    ppw,
                     self.num_frames + 1,
                     frame,
                     alpha,
-                    scene.grasp_stiffness,
-                    2.0 * np.sqrt(scene.grasp_stiffness * scene.cloth.particle_mass),
+                    self.grasp_gains,
                 ],
                 outputs=[state_in.particle_f],
             )
-        self.solver.step(state_in, state_out, self.control, None, scene.substep_dt)
+        self.solver.step(state_in, state_out, self.control, None, self.frame_dt / self.substeps)
 
     def _copy_frame(self, frame: int):
         wp.launch(
             contact_kernels.copy_frame,
             dim=self.model.particle_count,
             inputs=[
-                self.states[frame * self.scene.substeps].particle_q,
+                self.states[frame * self.substeps].particle_q,
                 self.particles_per_world,
                 self.num_frames + 1,
                 frame,
@@ -244,7 +340,7 @@ class _WarpRollout:
         )
 
     def _forward_launches(self):
-        substeps = self.scene.substeps
+        substeps = self.substeps
         self._copy_frame(0)
         for frame in range(self.num_frames):
             for i in range(substeps):
@@ -296,9 +392,30 @@ class _WarpRollout:
             self._backward_launches()
 
 
+def _call_rollout(sim: _WarpRollout, fn, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array):
+    """Check shapes, run the differentiable rollout: ``(final SimState, trajectory (B, F + 1, P, 3))``."""
+    b, p, f1, g = sim.num_worlds, sim.particles_per_world, sim.num_frames + 1, sim.num_grasps
+    expected = {
+        "particle_q": (state.particle_q.shape, (b, p, 3)),
+        "particle_qd": (state.particle_qd.shape, (b, p, 3)),
+        "rigid_poses": (rigid_poses.shape, (b, f1, 7)),
+        "grasp_targets": (grasp_targets.shape, (b, f1, g, 4)),
+    }
+    for name, (got, want) in expected.items():
+        if tuple(got) != want:
+            raise ValueError(f"{name} has shape {tuple(got)}, expected {want}")
+    trajectory, final_qd = fn(
+        state.particle_q.astype(jnp.float32),
+        state.particle_qd.astype(jnp.float32),
+        rigid_poses.astype(jnp.float32),
+        grasp_targets.astype(jnp.float32),
+    )
+    return SimState(trajectory[:, -1], final_qd), trajectory
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class NewtonRollout:
-    """Differentiable batched rollout of a scene (see :mod:`smdjax.sim.base` for shapes).
+    """Differentiable batched rollout of ``num_worlds`` copies of a scene (see :mod:`smdjax.sim.base`).
 
     Call it like a function: ``final_state, trajectory = rollout(state, rigid_poses, grasp_targets)``.
     """
@@ -315,24 +432,50 @@ class NewtonRollout:
         return SimState(jnp.asarray(q), jnp.zeros_like(jnp.asarray(q)))
 
     def __call__(self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array):
-        b, p, f1 = self.num_worlds, self.scene.num_particles, self.num_frames + 1
-        g = self._sim.num_grasps
-        expected = {
-            "particle_q": (state.particle_q.shape, (b, p, 3)),
-            "particle_qd": (state.particle_qd.shape, (b, p, 3)),
-            "rigid_poses": (rigid_poses.shape, (b, f1, 7)),
-            "grasp_targets": (grasp_targets.shape, (b, f1, g, 4)),
-        }
-        for name, (got, want) in expected.items():
-            if tuple(got) != want:
-                raise ValueError(f"{name} has shape {tuple(got)}, expected {want}")
-        trajectory, final_qd = self._fn(
-            state.particle_q.astype(jnp.float32),
-            state.particle_qd.astype(jnp.float32),
-            rigid_poses.astype(jnp.float32),
-            grasp_targets.astype(jnp.float32),
-        )
-        return SimState(trajectory[:, -1], final_qd), trajectory
+        return _call_rollout(self._sim, self._fn, state, rigid_poses, grasp_targets)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BatchedNewtonRollout:
+    """Differentiable rollout of ``B`` different scenes as the ``B`` worlds of one Newton model.
+
+    Shapes are padded (:class:`smdjax.sim.base.BatchLayout`): ``state`` ``(B, P, 3)`` with
+    ``P = layout.max_particles``, ``rigid_poses`` ``(B, F + 1, 7)``, ``grasp_targets``
+    ``(B, F + 1, G, 4)`` with ``G = layout.max_grasps``; the trajectory is ``(B, F + 1, P, 3)``.
+    Padding particles keep their input position and get zero gradients from every contact; padding
+    grasp rows exert no force. World ``b`` gives the same trajectory and gradients as ``scenes[b]``
+    rolled out alone (up to float32 summation order on CUDA).
+    """
+
+    layout: BatchLayout
+    num_frames: int
+    _sim: _WarpRollout
+    _fn: object
+
+    @property
+    def scenes(self) -> tuple[SceneSpec, ...]:
+        return self.layout.scenes
+
+    @property
+    def num_worlds(self) -> int:
+        return self.layout.num_worlds
+
+    @property
+    def particle_mask(self) -> np.ndarray:
+        """``(B, P)`` bool: real particles."""
+        return self.layout.particle_mask
+
+    @property
+    def grasp_mask(self) -> np.ndarray:
+        """``(B, G)`` bool: real grasp rows."""
+        return self.layout.grasp_mask
+
+    def initial_state(self) -> SimState:
+        q = jnp.asarray(self.layout.initial_positions())
+        return SimState(q, jnp.zeros_like(q))
+
+    def __call__(self, state: SimState, rigid_poses: jax.Array, grasp_targets: jax.Array):
+        return _call_rollout(self._sim, self._fn, state, rigid_poses, grasp_targets)
 
 
 def _make_jax_function(sim: _WarpRollout):
@@ -441,19 +584,34 @@ class NewtonBackend:
     name: str = "newton"
 
     def make_rollout(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> NewtonRollout:
-        return _cached_rollout(scene, num_worlds, num_frames, self.device or _device_for_jax(), self.graph_capture)
+        if num_worlds < 1:
+            raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+        sim, fn = _cached_simulation((scene,) * num_worlds, num_frames, self._device(), self.graph_capture)
+        return NewtonRollout(scene, num_worlds, num_frames, sim, fn)
+
+    def make_batched_rollout(self, scenes: Sequence[SceneSpec], num_frames: int) -> BatchedNewtonRollout:
+        """One rollout whose world ``b`` simulates ``scenes[b]`` (see :class:`BatchedNewtonRollout`).
+
+        The scenes may differ in everything but ``frame_dt`` and ``substeps``.
+        """
+        scenes = tuple(scenes)
+        sim, fn = _cached_simulation(scenes, num_frames, self._device(), self.graph_capture)
+        return BatchedNewtonRollout(sim.layout, num_frames, sim, fn)
 
     def native(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> _WarpRollout:
         """The underlying Warp simulation (benchmarks compare against it); not for general use."""
-        return _WarpRollout(scene, num_worlds, num_frames, self.device or _device_for_jax(), self.graph_capture)
+        return _WarpRollout(BatchLayout((scene,) * num_worlds), num_frames, self._device(), self.graph_capture)
+
+    def _device(self) -> str:
+        return self.device or _device_for_jax()
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_rollout(scene, num_worlds, num_frames, device, capture) -> NewtonRollout:
-    # Scenes hash by identity (eq=False), so each scene object compiles once per shape.
+def _cached_simulation(scenes: tuple[SceneSpec, ...], num_frames, device, capture):
+    # Scenes hash by identity (eq=False), so each tuple of scene objects compiles once per horizon.
     wp.init()
-    sim = _WarpRollout(scene, num_worlds, num_frames, device, capture)
-    return NewtonRollout(scene, num_worlds, num_frames, sim, _make_jax_function(sim))
+    sim = _WarpRollout(BatchLayout(scenes), num_frames, device, capture)
+    return sim, _make_jax_function(sim)
 
 
 def make_backend(**options) -> NewtonBackend:
@@ -483,3 +641,14 @@ def check_health(trajectory: np.ndarray, scene: SceneSpec) -> None:
                 f"runaway particle velocity {speed:.1f} m/s > {scene.max_speed} m/s: the simulation is "
                 "unstable (increase sim.substeps, lower contact stiffness, or raise particle mass)"
             )
+
+
+def check_batched_health(trajectory: np.ndarray, layout: BatchLayout) -> None:
+    """:func:`check_health` of every world of a padded trajectory ``(B, F + 1, P, 3)`` against its own
+    scene's limits, on its real particles only; the error names the world."""
+    trajectory = np.asarray(trajectory)
+    for b, scene in enumerate(layout.scenes):
+        try:
+            check_health(layout.unpad_particles(trajectory, b)[None], scene)
+        except SimulationError as err:
+            raise SimulationError(f"world {b}: {err}") from None
