@@ -336,6 +336,7 @@ def render(
     meshes: Sequence[SceneMesh],
     rng: np.random.Generator | None = None,
     noise: bool = True,
+    hits: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> DepthRender:
     """Ray-cast ``camera`` against ``meshes``.
 
@@ -345,6 +346,9 @@ def render(
       rng: random generator for depth noise (required when ``noise`` and the camera's
         ``depth_noise_std > 0``).
       noise: apply the camera's Gaussian depth noise.
+      hits: the ray cast already done elsewhere (e.g. on the simulator's device,
+        :mod:`smdjax.sim.newton_camera`), in the form of ``_ray_cast`` over the meshes' faces in
+        order: ``(t (H*W,) [m], inf on a miss; triangle (H*W,), -1 on a miss; barycentric (H*W, 3))``.
 
     Returns:
       A :class:`DepthRender`.
@@ -366,7 +370,7 @@ def render(
     else:
         triangles = np.zeros((0, 3, 3))
         mesh_of = local = np.zeros(0, np.int64)
-    t, tri, bary = _ray_cast(camera, triangles)
+    t, tri, bary = _ray_cast(camera, triangles) if hits is None else hits
     forward = camera.rotation[:, 2]
     depth = t * (dirs @ forward)
     valid = (tri >= 0) & (depth >= camera.near) & (depth <= camera.far)
