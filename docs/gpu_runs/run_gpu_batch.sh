@@ -13,8 +13,19 @@ export PYTHONPATH=/tmp/pkg:/tmp/site PYTHONUNBUFFERED=1
 cd $HERE
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee $OUT/gpu.txt
 python -c "import warp as wp, newton, jax; wp.init(); print('warp', wp.__version__, 'newton', newton.__version__, 'jax', jax.__version__, jax.devices())" 2>&1 | grep -v "^   " | tee -a $OUT/gpu.txt
-B=experiments/bench_scaling.py
-timeout ${T1:-200} python $B --what growth --growth-resolutions 8,16,32,64,128 --growth-frames 5,10,20,40,80 --resolution 32 --frames 10 --substeps 8 --repeats 5 --out $OUT/growth_gpu.json 2>&1 | grep -v "^Warp\|^Module\|^   " | tee $OUT/growth_gpu.log
-timeout ${T2:-260} python $B --what batched --task ${TASK:-hanger} --worlds ${WORLDS:-1,16,64,256} --frames 10 --repeats 3 --out $OUT/batched_gpu.json 2>&1 | grep -v "^Warp\|^Module\|^   " | tee $OUT/batched_gpu.log
-timeout ${T3:-80} python $B --what render --task ${TASK:-hanger} --worlds 1,16,64 --repeats 3 --out $OUT/render_gpu.json 2>&1 | grep -v "^Warp\|^Module\|^   " | tee $OUT/render_gpu.log
+# One process for all tables (JAX and Warp start once; Warp compiles its CUDA kernels once); each table's
+# JSON is written as soon as it is done, so a timeout keeps the finished ones.
+cat > /tmp/bench_all.py <<'PY'
+import sys
+sys.path.insert(0, "experiments")
+import bench_scaling as b
+out, task = sys.argv[1], sys.argv[2]
+b.main(["--what", "growth", "--growth-resolutions", "8,16,32,64,128", "--growth-frames", "5,10,20,40", "--resolution", "32",
+        "--frames", "10", "--substeps", "8", "--repeats", "3", "--out", f"{out}/growth_gpu.json"])
+b.main(["--what", "batched", "--task", task, "--worlds", "1,16,64,256", "--frames", "10", "--repeats", "3",
+        "--out", f"{out}/batched_gpu.json"])
+b.main(["--what", "render", "--task", task, "--worlds", "1,16,64", "--repeats", "3", "--out", f"{out}/render_gpu.json"])
+PY
+timeout ${T:-200} python /tmp/bench_all.py $OUT ${TASK:-hanger} 2>&1 \
+  | grep -v -E '^(Warp |Module |   CUDA Toolkit|   Devices:|     "(cpu|cuda:[0-9]+)"|   Kernel cache:|     /)' | tee $OUT/bench_gpu.log
 echo done
