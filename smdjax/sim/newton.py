@@ -1,7 +1,10 @@
 """Newton/Warp backend: differentiable cloth rollouts as a JAX function.
 
-This is the only module of smdjax that touches Warp arrays or ``wp.Tape``. It builds one Newton
-``Model`` holding ``B`` independent worlds (``ModelBuilder.replicate``), advances it with
+This is the only module of smdjax that touches Warp arrays or ``wp.Tape`` (besides the depth camera of
+:mod:`smdjax.sim.newton_camera`). It builds one Newton ``Model`` holding ``B`` independent worlds:
+``B`` copies of one scene (:meth:`NewtonBackend.make_rollout`, ``ModelBuilder.replicate``) or ``B``
+different scenes (:meth:`NewtonBackend.make_batched_rollout`, one ``add_world`` each, every world padded
+with inert particles to the largest one, per-world physics in the contact kernels' tables). It advances it with
 ``SolverSemiImplicit`` (FEM triangles, bending edges, seam springs), adds particle contacts with the
 kinematic rigid body and the table and robot A's grasp springs from :mod:`smdjax.kernels.contacts`,
 records everything on a ``wp.Tape`` and (by default) captures the forward and the backward pass as
