@@ -301,7 +301,8 @@ def bench_batched(args) -> list[dict]:
     """Rollouts/s of ``B`` different task instances as ``B`` worlds, beside ``B`` copies of one."""
     import numpy as np
 
-    from smdjax.sim.newton import NewtonBackend, check_batched_health
+    from smdjax.sim.health import check_batched_health
+    from smdjax.sim.newton import NewtonBackend
 
     backend = NewtonBackend()
     rows = []

@@ -16,7 +16,8 @@ from conftest import tiny_scene
 from smdjax.scenes.cloth import grid_faces
 
 from smdjax.sim import BatchLayout, ClothSpec, RigidSpec, SceneSpec, SimState, SimulationError
-from smdjax.sim.newton import NewtonBackend, check_batched_health
+from smdjax.sim.health import check_batched_health
+from smdjax.sim.newton import NewtonBackend
 
 FRAMES = 5
 # On the CPU Warp runs a kernel's threads in order, so every particle's forces are summed in the same
