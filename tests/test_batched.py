@@ -15,7 +15,16 @@ import pytest
 from conftest import tiny_scene
 from smdjax.scenes.cloth import grid_faces
 
-from smdjax.sim import BatchLayout, ClothSpec, RigidSpec, SceneSpec, SimState, SimulationError
+from smdjax.sim import (
+    BatchedBackend,
+    BatchedRollout,
+    BatchLayout,
+    ClothSpec,
+    RigidSpec,
+    SceneSpec,
+    SimState,
+    SimulationError,
+)
 from smdjax.sim.health import check_batched_health
 from smdjax.sim.newton import NewtonBackend
 
@@ -146,6 +155,7 @@ def weighted_final(rollout, q, poses, targets, w):
 
 
 def test_layout_pads_and_masks(batched, scenes):
+    assert isinstance(batched, BatchedRollout) and isinstance(NewtonBackend(), BatchedBackend)
     layout = batched.layout
     assert layout.max_particles == max(s.num_particles for s in scenes) == 53
     assert layout.max_grasps == 2
