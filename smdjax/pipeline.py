@@ -25,8 +25,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from . import observe, tracking
-from .agent import TRANSFER_METHODS, Agent, AgentConfig, Lesson
+from . import observe, tracking, validation
+from .agent import Agent, AgentConfig, Lesson
 from .errors import EpisodeError, failure_module_of
 from .optim import OptimConfig
 from .planning import AuxiliaryStage, InteractionStage, PlanningError
@@ -303,8 +303,7 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
     ``initial_deformation``), the optimiser's record (``iterations``, ``gradient_health``, final
     keypoint costs as believed) and timings."""
     t_start = time.perf_counter()
-    if config.transfer not in TRANSFER_METHODS:  # before anything is built
-        raise EpisodeError("config", f"demo.transfer must be one of {TRANSFER_METHODS}, got {config.transfer!r}")
+    validation.validate_episode_config(config)  # every option, before anything is built
     say = progress or (lambda *_: None)
     ep = None
     phase = "prepare"

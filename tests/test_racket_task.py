@@ -106,7 +106,7 @@ def test_episode_smoke_runs_all_stages_on_a_novel_instance(novel_episode):
 
 
 def test_bad_transfer_option_is_refused():
-    with pytest.raises(EpisodeError, match="demo.transfer must be one of"):
+    with pytest.raises(EpisodeError, match="demo.transfer"):
         run_episode(EpisodeConfig(transfer="nearest"))
 
 

@@ -136,8 +136,9 @@ class HangerTask(Task):
         rng = np.random.default_rng(seed)
         sp = shirt_scene.sample_shirt_params(rng, cfg["shirt_ranges"])
         hp = hanger_scene.sample_hanger_params(rng, cfg["hanger_ranges"])
-        user_rigid, user_cloth = common.user_meshes(cfg, seed)
-        rigid = user_rigid or hanger_scene.make_hanger(hp, seed=seed)
+        reference = hanger_scene.make_hanger(hp, seed=seed)
+        user_rigid, user_cloth = common.user_meshes(cfg, seed, reference)
+        rigid = user_rigid or reference
         rigid_regions = (
             common.generic_rigid_regions(rigid.surface_points)
             if user_rigid

@@ -159,8 +159,9 @@ class PeanutsTask(Task):
         size = common.sample_ranges(rng, cfg["bag_ranges"], ["length", "width"])
         sp = scoop_scene.sample_scoop_params(rng, cfg["scoop_ranges"])
         count = int(rng.integers(cfg["peanut_count"][0], cfg["peanut_count"][1] + 1))
-        user_rigid, user_cloth = common.user_meshes(cfg, seed)
-        rigid = user_rigid or scoop_scene.make_scoop(sp, seed=seed)
+        reference = scoop_scene.make_scoop(sp, seed=seed)
+        user_rigid, user_cloth = common.user_meshes(cfg, seed, reference)
+        rigid = user_rigid or reference
         rigid_regions = (
             common.generic_rigid_regions(rigid.surface_points)
             if user_rigid
