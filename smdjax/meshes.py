@@ -566,6 +566,25 @@ def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(d2.min(1)).mean() + np.sqrt(d2.min(0)).mean())
 
 
+#: Reference extents within this fraction of each other count as equal (see :func:`_reference_axes`).
+_EXTENT_TIE = 0.05
+
+
+def _reference_axes(points: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` the reference's principal axes as columns: its body axes (the procedural shapes are
+    axis-aligned) ordered by extent, largest first. Extents within :data:`_EXTENT_TIE` of each other
+    keep the body order, so a near-square reference (a book of equal height and width) does not
+    hand the user's mesh an arbitrary in-plane angle, as its principal component analysis would."""
+    extent = np.ptp(np.asarray(points, np.float64), axis=0)
+    order = [0, 1, 2]
+    for i in range(3):
+        for j in range(2 - i):
+            a, b = order[j], order[j + 1]
+            if extent[b] > (1.0 + _EXTENT_TIE) * extent[a]:
+                order[j], order[j + 1] = b, a
+    return np.eye(3)[:, order]
+
+
 def _normalised(points: np.ndarray) -> np.ndarray:
     """Points of a principal frame scaled per axis to the unit box (sizes differ within a family)."""
     lo, hi = points.min(0), points.max(0)
@@ -606,7 +625,8 @@ def align_rigid_mesh(
         rotation, origin = axes.T, centre
         if align == "reference":
             ref = np.asarray(reference_points, np.float64)
-            ref_centre, ref_axes = principal_frame(ref)
+            ref_centre, _ = principal_frame(ref)
+            ref_axes = _reference_axes(ref)
             ref_local = (ref - ref_centre) @ ref_axes
             samples = (sample_surface(mesh, min(len(ref), 600), seed) - centre) @ axes
             scores = [_chamfer(_normalised(samples @ s), _normalised(ref_local)) for s in _AXIS_FLIPS]
