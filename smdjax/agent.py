@@ -178,7 +178,7 @@ class Belief:
             first = np.argmax(closed, axis=0)  # the frame at which each finger closes
             points = np.asarray(command.grasp_points)[first, np.arange(g)][closing]
             n_cloth = self.model.scene.cloth.num_particles
-            ids = pinch(self.positions[:n_cloth], points)
+            ids = pinch(self.positions[:n_cloth], self.model.scene.cloth.faces, points)
             self.finger_particles[closing] = ids
             self.offsets[closing] = np.where(ids[:, None] >= 0, self.positions[np.maximum(ids, 0)] - points, 0.0)
         opened = ~closed.any(axis=0)

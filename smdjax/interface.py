@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 
-#: A closing finger pinches the topmost cloth particle within this horizontal distance [m] of it.
+#: A closing finger pinches a cloth particle within this horizontal distance [m] of it (see :func:`pinch`).
 PINCH_RADIUS = 0.03
 
 
@@ -87,20 +87,33 @@ class DemoRecord:
         return int(self.tool_poses.shape[0]) - 1
 
 
-def pinch(cloth_q: np.ndarray, points: np.ndarray, radius: float = PINCH_RADIUS) -> np.ndarray:
-    """Cloth particles ``(G,)`` pinched by fingers closing at ``points (G, 3)`` [m]: the topmost particle
-    within ``radius`` [m] horizontally of each point, ``-1`` where there is none."""
+def pinch(cloth_q: np.ndarray, faces: np.ndarray, points: np.ndarray, radius: float = PINCH_RADIUS) -> np.ndarray:
+    """Cloth particles ``(G,)`` pinched by fingers closing from above at ``points (G, 3)`` [m], ``-1``
+    where there is none within ``radius`` [m] horizontally.
+
+    A gripper coming from above closes on the cloth surface that faces it: among the particles in
+    reach, those of the upper side (vertex normal of the outward-oriented ``faces (F, 3)`` pointing up;
+    every family's upper layer does) come first, then the one nearest to the finger. Two layers that
+    lie flat coincide in the simulator (no self-collision), so height alone cannot tell them apart."""
     q = np.asarray(cloth_q, np.float64)
+    up = vertex_normals(q, faces)[:, 2] > 0.3
     out = np.full(len(points), -1, np.int64)
     for g, p in enumerate(np.asarray(points, np.float64)):
         near = np.flatnonzero(np.linalg.norm(q[:, :2] - p[:2], axis=1) <= radius)
         if near.size:
-            # among the particles in reach, the gripper closes on the cloth nearest the finger height
-            # from above: the topmost one that is not above the finger by more than the radius
-            below = near[q[near, 2] <= p[2] + radius]
-            pool = below if below.size else near
-            out[g] = pool[np.argmax(q[pool, 2])]
+            pool = near[up[near]] if up[near].any() else near
+            out[g] = pool[np.argmin(np.linalg.norm(q[pool] - p, axis=1))]
     return out
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(V, 3)`` unit area-weighted vertex normals of a triangle mesh (zero for unused vertices)."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], n)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
 
 
 def driving_fingers(finger_particles: np.ndarray) -> np.ndarray:

@@ -372,18 +372,27 @@ def correct(
 def visible_faces(cameras, cloth_positions: np.ndarray, faces: np.ndarray, occluders=()) -> np.ndarray:
     """``(F,)`` bool: cloth faces hit by at least one camera pixel when the cloth is at
     ``cloth_positions (P, 3)`` [m], with ``occluders`` (:class:`smdjax.observe.SceneMesh`, for instance
-    the rigid body at the robot's own pose) in front of it."""
+    the rigid body at the robot's own pose) in front of it.
+
+    Only faces whose outward normal faces a camera can be seen by it (back faces are culled): the
+    two layers of a flat bag coincide in the simulator, and the lower layer's faces (normals down)
+    must not count as seen where a ray happens to hit them first."""
     from . import observe
 
-    cloth = observe.SceneMesh(
-        np.asarray(cloth_positions, np.float64), np.asarray(faces), observe.DEFORMABLE_ID, "belief"
-    )
-    meshes = [cloth, *occluders]
+    q = np.asarray(cloth_positions, np.float64)
+    faces = np.asarray(faces)
+    tri = q[faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    centroids = tri.mean(axis=1)
     seen = np.zeros(len(faces), bool)
     for cam in cameras:
-        r = observe.render(dataclasses.replace(cam, depth_noise_std=0.0), meshes)
+        front = np.flatnonzero(np.sum(normals * (np.asarray(cam.position) - centroids), axis=1) > 0.0)
+        if not front.size:
+            continue
+        cloth = observe.SceneMesh(q, faces[front], observe.DEFORMABLE_ID, "belief")
+        r = observe.render(dataclasses.replace(cam, depth_noise_std=0.0), [cloth, *occluders])
         hit = (r.mesh_index == 0) & (r.object_id == observe.DEFORMABLE_ID)
-        seen[np.unique(r.triangle_id[hit])] = True
+        seen[front[np.unique(r.triangle_id[hit])]] = True
     return seen
 
 
@@ -484,8 +493,8 @@ class Observer:
     def start_dense(self, clouds: dict, keypoint_particles: np.ndarray, belief_q: np.ndarray) -> None:
         """Embed the first observed deformable cloud with the keypoints' belief positions on it.
 
-        Only keypoints on faces the cameras see at that moment can anchor the belief later (a hidden
-        keypoint's embedding is the visible surface's above it)."""
+        Only keypoints on faces the cameras see at that moment, and see again later, anchor the
+        belief (a hidden keypoint's embedding is the visible surface's in front of it)."""
         if self.config.dense == "off":
             return
         self.dense_particles = np.asarray(keypoint_particles, np.int32)
@@ -549,9 +558,13 @@ class Observer:
         elif self.dense_tracker is not None:
             dense_info, match = self._dense_report(clouds["deformable"])
             if self.config.dense == "anchor":
-                weights = (
-                    self.config.w_dense * np.clip(match.confidence, 0, 1) * (~match.low_confidence) * self.dense_visible
-                )
+                # only keypoints the cameras see now can be matched by their appearance (a hidden one's
+                # match is the visible surface in front of it)
+                with self.timed("visibility"):
+                    rigid = observe.rigid_mesh(self.scene, rigid_pose)
+                    seen = visible_particles(self.cameras, prior_q[:n_cloth], self.model.faces, occluders=[rigid])
+                visible = self.dense_visible & seen[self.dense_particles]  # seen at the start and now
+                weights = self.config.w_dense * np.clip(match.confidence, 0, 1) * (~match.low_confidence) * visible
                 anchors = np.concatenate([np.zeros(0, np.int32) if anchors is None else anchors, self.dense_particles])
                 anchor_targets = np.concatenate(
                     [np.zeros((0, 3)) if anchor_targets is None else anchor_targets, match.positions]

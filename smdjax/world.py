@@ -12,9 +12,10 @@ through two plain records:
 * :class:`Command` (agent -> world): robot B's end-effector poses and robot A's finger points and
   closures over a chunk of frames.
 
-Grasping is physical, not by index: when a finger closes at a point, the world pinches the topmost
-cloth particle within :data:`PINCH_RADIUS` of it (a gripper coming from above) and holds it at the
-finger's offset from then on; a finger that closes on nothing holds nothing. The tool moves with
+Grasping is physical, not by index: when a finger closes at a point, the world pinches the particle
+of the cloth's upper surface nearest to it within :data:`~smdjax.interface.PINCH_RADIUS` (a gripper
+coming from above, :func:`~smdjax.interface.pinch`) and holds it at the finger's offset from then
+on; a finger that closes on nothing holds nothing. The tool moves with
 robot B's hand: ``true tool pose = hand pose * (the tool's pose in the hand)``, where the tool's
 pose in the hand is fixed when the hand closes on it (:meth:`World.grasp_tool`) from where the
 agent believed the tool to be.
@@ -237,7 +238,7 @@ class World:
         newly = closing & ~t.closed
         if newly.any():
             q = np.asarray(t.state.particle_q[0])[: t.scene.cloth.num_particles]
-            ids = pinch(q, points[newly])
+            ids = pinch(q, t.scene.cloth.faces, points[newly])
             t.pinched[newly] = ids
             t.pinch_offsets[newly] = np.where(ids[:, None] >= 0, q[np.maximum(ids, 0)] - points[newly], 0.0)
         opened = ~closing
