@@ -13,7 +13,7 @@ from smdjax.sim.health import check_health
 from smdjax.sim.newton import NewtonBackend
 
 # Central differences in float32 through ~100 substeps: relative agreement we require.
-FD_STEP = 3e-4  # smaller steps hit float32 noise, larger ones average over contact events
+FD_STEP = 1e-4  # agrees to ~2% at every point; 3e-4 straddles a contact switch at height 0.03, frame 3
 FD_RTOL = 0.15
 FD_ATOL = 0.01
 TAPE_RTOL = 1e-5
@@ -124,7 +124,9 @@ def test_two_rollouts_in_one_gradient_recompute_forward(setup):
 
 def test_blow_up_is_detected():
     unstable = dataclasses.replace(tiny_scene(grasp=False, lift=0.05), substeps=1, contact_stiffness=5e4)
-    rollout = NewtonBackend().make_rollout(unstable, 1, 20)
+    with pytest.raises(ValueError, match="unstable integration"):  # refused before simulating
+        NewtonBackend().make_rollout(unstable, 1, 20)
+    rollout = NewtonBackend(check_stability=False).make_rollout(unstable, 1, 20)
     _, traj = rollout(rollout.initial_state(), jnp.asarray(capsule_path(1, 20, height=5.0)), jnp.zeros((1, 21, 0, 4)))
     with pytest.raises(SimulationError, match="unstable|NaN|left the scene"):
         check_health(np.asarray(traj), unstable)

@@ -205,3 +205,43 @@ def test_position_cost_of_zero_pairs_or_mismatched_sets_is_an_error():
         costs.position_cost(jnp.zeros((0, 3)), jnp.zeros((0, 3)))
     with pytest.raises(ValueError, match="one shape"):
         costs.position_cost(jnp.zeros((3, 3)), jnp.zeros((4, 3)))
+
+
+# ------------------------------------------------------------------------ integration stability
+def reference_growth(stiffness, damping, mass, dt, steps=3000):
+    """Growth per step of semi-implicit Euler measured by iterating it (renormalised; no eigenvalues)."""
+    x, v, log_growth = 1.0, 0.0, 0.0
+    for i in range(steps):
+        v = v + dt * (-stiffness * x - damping * v) / mass
+        x = x + dt * v
+        norm = np.hypot(x, v * dt)
+        x, v = x / norm, v / norm
+        if i >= steps // 2:
+            log_growth += np.log(norm)
+    return float(np.exp(log_growth / (steps - steps // 2)))
+
+
+@pytest.mark.parametrize(
+    "k,c",
+    [(200.0, 1.0), (260.0, 1.0 + 0.5 * 2 * np.sqrt(60 * 0.002)), (260.0, 1.0 + 2 * np.sqrt(60 * 0.002)), (400.0, 0.5)],
+)
+def test_spring_damper_growth_matches_iterated_integrator(k, c):
+    from smdjax.sim.health import spring_damper_growth
+
+    dt = 1.0 / 30.0 / 16
+    assert spring_damper_growth(k, c, 0.002, dt) == pytest.approx(reference_growth(k, c, 0.002, dt), rel=1e-3)
+
+
+def test_stability_check_refuses_critical_grasp_damping_on_the_task_parameters():
+    from smdjax.sim import health
+    from smdjax.sim.base import GRASP_DAMPING_RATIO
+    from smdjax.tasks import get_task
+
+    scene = get_task("book").build({}, 1).scene
+    health.check_integration_stability(scene, GRASP_DAMPING_RATIO)  # the backends' ratio (0.5): x0.65
+    with pytest.raises(ValueError, match=r"grasped particle in contact grows by x1\.053.*sim\.substeps"):
+        health.check_integration_stability(scene, 1.0)
+    import dataclasses
+
+    with pytest.raises(ValueError, match=r"cloth particle in contact"):
+        health.check_integration_stability(dataclasses.replace(scene, substeps=4), GRASP_DAMPING_RATIO)

@@ -23,7 +23,9 @@ world 0 unperturbed) and the objective is their mean (randomised smoothing with 
 numbers). The iterate with the lowest unperturbed loss is returned.
 
 Optimiser: optax ``clip_by_global_norm -> adam`` under ``apply_if_finite`` (a NaN/inf gradient
-skips the update instead of corrupting the iterate; repeated failures raise).
+skips the update instead of corrupting the iterate). A skipped update leaves the iterate, and so
+the next gradient, unchanged: after ``max_nonfinite`` consecutive skips the stage stops and returns
+its best finite iterate with a warning (``apply_if_finite`` would otherwise apply the NaN update).
 """
 
 from __future__ import annotations
@@ -193,7 +195,8 @@ class OptimResult:
       best_world: 0 (the unperturbed world); loss_history: ``(steps, B)`` per-world losses.
       terms: loss terms (c_pos [m], c_ori [rad], ...) of the best iterate; initial_terms: of the first.
       skipped_steps: updates skipped because the gradient was NaN/inf (``optax.apply_if_finite``);
-        nonzero means the rollout's gradient broke somewhere and is worth a look.
+        nonzero means the rollout's gradient broke somewhere and is worth a look. After
+        ``max_nonfinite`` consecutive skips the stage stops early (``len(terms_history)`` iterations ran).
       wall_time: [s].
     """
 
@@ -299,13 +302,23 @@ def optimize_stage(
         if progress is not None:
             progress(i, float(per_world[0]))
         delta = new_delta
+        if int(opt_state.notfinite_count) >= config.max_nonfinite:
+            stopped_at = i + 1
+            break
+    else:
+        stopped_at = None
     if best_terms is None:
         raise OptimizationError("every iterate had a non-finite loss")
     skipped = int(opt_state.total_notfinite)
     if skipped:
+        stop = (
+            ""
+            if stopped_at is None
+            else f"; stopped after {stopped_at} iterations ({config.max_nonfinite} consecutive non-finite gradients)"
+        )
         warnings.warn(
             f"optimize_stage: {skipped} of {config.steps} updates were skipped because the gradient was "
-            "NaN/inf (check the rollout's gradient, e.g. with jax_debug_nans)",
+            f"NaN/inf{stop} (check the rollout's gradient, e.g. with jax_debug_nans)",
             RuntimeWarning,
             stacklevel=2,
         )

@@ -35,6 +35,13 @@ class SimulationError(RuntimeError):
     """A rollout blew up (NaN, runaway velocity, particles far outside the scene)."""
 
 
+#: Damping of robot A's grasp springs as a fraction of critical damping ``2 sqrt(k m)`` (both
+#: backends). Below critical because the grasp damper and a contact's damper act on the same particle
+#: when the rigid body touches a grasped particle; at 1.0 their sum leaves the stability region of
+#: the explicit integrator for the tasks' contact parameters (see smdjax.sim.health.check_integration_stability).
+GRASP_DAMPING_RATIO = 0.5
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class SimState:
@@ -111,7 +118,8 @@ class SceneSpec:
       contact_stiffness: particle-rigid and particle-ground normal stiffness [N/m].
       contact_damping: normal damping [N s/m].
       friction: Coulomb coefficient; friction_stiffness: regularised friction slope [N s/m].
-      grasp_stiffness: spring stiffness pulling grasped particles to their targets [N/m].
+      grasp_stiffness: spring stiffness pulling grasped particles to their targets [N/m]; its damping is
+        ``GRASP_DAMPING_RATIO * 2 sqrt(grasp_stiffness * particle_mass)`` [N s/m].
       max_speed: velocity above which a particle counts as blown up [m/s].
       max_extent: distance from the origin beyond which a particle counts as blown up [m].
       loose_particles: ``(L, 3)`` [m] initial positions of free particles that are not part of the

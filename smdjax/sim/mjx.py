@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import geometry
-from .base import SceneSpec, SimState, SimulationError
+from .base import GRASP_DAMPING_RATIO, SceneSpec, SimState, SimulationError
 
 # ---------------------------------------------------------------------------------------------
 # Named constants
@@ -64,8 +64,6 @@ CONTACTS_PER_PARTICLE = 1.5
 MIN_CONTACT_POINTS = 64
 #: Seam tendon stiffness relative to ``cloth.stretch_stiffness`` (as the Newton backend).
 SEAM_STIFFNESS_FACTOR = 4.0
-#: Damping of the grasp spring as a fraction of critical damping ``2 sqrt(k m)`` (as the Newton backend).
-GRASP_DAMPING_RATIO = 1.0
 #: Contact time constant at least this many substeps, and damping ratio at least this (stability).
 CONTACT_MIN_TIMECONST_STEPS = 2.0
 CONTACT_MIN_DAMPRATIO = 1.0

@@ -27,7 +27,8 @@ import numpy as np
 import warp as wp
 
 from ..kernels import contacts as contact_kernels
-from .base import SceneSpec, SimState
+from .base import GRASP_DAMPING_RATIO, SceneSpec, SimState
+from .health import check_integration_stability
 
 # Seam springs are much stiffer than the cloth so stitched layers stay together.
 _SEAM_STIFFNESS_FACTOR = 4.0
@@ -224,7 +225,7 @@ class _WarpRollout:
                     frame,
                     alpha,
                     scene.grasp_stiffness,
-                    2.0 * np.sqrt(scene.grasp_stiffness * scene.cloth.particle_mass),
+                    GRASP_DAMPING_RATIO * 2.0 * np.sqrt(scene.grasp_stiffness * scene.cloth.particle_mass),
                 ],
                 outputs=[state_in.particle_f],
             )
@@ -434,17 +435,25 @@ class NewtonBackend:
     Attributes:
       device: Warp device ("cpu", "cuda:0"); ``None`` follows JAX's default backend.
       graph_capture: capture forward and backward as Warp graphs (CPU and CUDA).
+      check_stability: refuse scenes whose contact and grasp spring-dampers are outside the explicit
+        integrator's stability region (:func:`smdjax.sim.health.check_integration_stability`);
+        ``False`` only to study unstable settings.
     """
 
     device: str | None = None
     graph_capture: bool = True
     name: str = "newton"
+    check_stability: bool = True
 
     def make_rollout(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> NewtonRollout:
+        if self.check_stability:
+            check_integration_stability(scene, GRASP_DAMPING_RATIO)
         return _cached_rollout(scene, num_worlds, num_frames, self.device or _device_for_jax(), self.graph_capture)
 
     def native(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> _WarpRollout:
         """The underlying Warp simulation (benchmarks compare against it); not for general use."""
+        if self.check_stability:
+            check_integration_stability(scene, GRASP_DAMPING_RATIO)
         return _WarpRollout(scene, num_worlds, num_frames, self.device or _device_for_jax(), self.graph_capture)
 
 
