@@ -72,8 +72,7 @@ class _NanGradientRollout:
         return state, traj
 
 
-def test_nan_gradients_are_counted_and_reported_not_silent():
-    rollout = _NanGradientRollout()
+def _nan_gradient_setup():
     q = jnp.asarray(np.eye(3, dtype=np.float32)[None] * 0.1)
     problem = KeypointProblem(
         rigid_body_points=np.eye(3, dtype=np.float32) * 0.05,
@@ -82,7 +81,11 @@ def test_nan_gradients_are_counted_and_reported_not_silent():
         plane_order=np.arange(3, dtype=np.int32),
         table_points=np.zeros((1, 3), np.float32),
     )
-    start = np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0], np.float32)
+    return _NanGradientRollout(), q, problem, np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0], np.float32)
+
+
+def test_nan_gradients_are_counted_and_reported_not_silent():
+    rollout, q, problem, start = _nan_gradient_setup()
     config = OptimConfig(steps=3, num_waypoints=2, restarts=1)
     targets = np.zeros((1, rollout.num_frames + 1, 0, 4), np.float32)
     with pytest.warns(RuntimeWarning, match="3 of 3 updates were skipped"):
@@ -95,16 +98,7 @@ def test_nan_gradients_are_counted_and_reported_not_silent():
 def test_repeated_nan_gradients_stop_the_stage_with_a_finite_iterate():
     """A skipped update leaves the iterate (and so the NaN gradient) unchanged: after max_nonfinite
     skips the stage stops instead of letting apply_if_finite apply the NaN update."""
-    rollout = _NanGradientRollout()
-    q = jnp.asarray(np.eye(3, dtype=np.float32)[None] * 0.1)
-    problem = KeypointProblem(
-        rigid_body_points=np.eye(3, dtype=np.float32) * 0.05,
-        deformable_particles=np.arange(3, dtype=np.int32),
-        deformable_offsets=np.zeros((3, 3), np.float32),
-        plane_order=np.arange(3, dtype=np.int32),
-        table_points=np.zeros((1, 3), np.float32),
-    )
-    start = np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0], np.float32)
+    rollout, q, problem, start = _nan_gradient_setup()
     config = OptimConfig(steps=12, num_waypoints=2, restarts=1, max_nonfinite=3)
     targets = np.zeros((1, rollout.num_frames + 1, 0, 4), np.float32)
     with pytest.warns(RuntimeWarning, match="3 of 12 updates were skipped.*stopped after 3 iterations"):
