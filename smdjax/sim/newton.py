@@ -31,7 +31,8 @@ import numpy as np
 import warp as wp
 
 from ..kernels import contacts as contact_kernels
-from .base import BatchLayout, SceneSpec, SimState
+from .base import GRASP_DAMPING_RATIO, BatchLayout, SceneSpec, SimState
+from .health import check_integration_stability
 
 # Seam springs are much stiffer than the cloth so stitched layers stay together.
 _SEAM_STIFFNESS_FACTOR = 4.0
@@ -156,7 +157,11 @@ class _WorldTables:
             [[s.contact_stiffness, s.contact_damping, s.friction, s.friction_stiffness] for s in scenes], np.float32
         )
         gains = np.array(
-            [[s.grasp_stiffness, 2.0 * np.sqrt(s.grasp_stiffness * s.cloth.particle_mass)] for s in scenes], np.float32
+            [
+                [s.grasp_stiffness, GRASP_DAMPING_RATIO * 2.0 * np.sqrt(s.grasp_stiffness * s.cloth.particle_mass)]
+                for s in scenes
+            ],
+            np.float32,
         )
         grasp_index = np.full((layout.num_worlds, layout.max_grasps), -1, np.int32)
         pair_contact = np.zeros((layout.num_worlds, layout.max_particles), np.int32)
@@ -580,15 +585,21 @@ class NewtonBackend:
     Attributes:
       device: Warp device ("cpu", "cuda:0"); ``None`` follows JAX's default backend.
       graph_capture: capture forward and backward as Warp graphs (CPU and CUDA).
+      check_stability: refuse scenes whose contact and grasp spring-dampers are outside the explicit
+        integrator's stability region (:func:`smdjax.sim.health.check_integration_stability`);
+        ``False`` only to study unstable settings.
     """
 
     device: str | None = None
     graph_capture: bool = True
     name: str = "newton"
+    check_stability: bool = True
 
     def make_rollout(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> NewtonRollout:
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+        if self.check_stability:
+            check_integration_stability(scene, GRASP_DAMPING_RATIO)
         sim, fn = _cached_simulation((scene,) * num_worlds, num_frames, self._device(), self.graph_capture)
         return NewtonRollout(scene, num_worlds, num_frames, sim, fn)
 
@@ -598,7 +609,10 @@ class NewtonBackend:
         The scenes may differ in everything but ``frame_dt`` and ``substeps``.
         """
         scenes = tuple(scenes)
-        sim, fn = _cached_simulation(scenes, num_frames, self._device(), self.graph_capture)
+        sim, fn = _cached_simulation(scenes, num_frames, self._device(), self.graph_capture)  # checks the batch
+        if self.check_stability:
+            for scene in scenes:
+                check_integration_stability(scene, GRASP_DAMPING_RATIO)
         return BatchedNewtonRollout(sim.layout, num_frames, sim, fn)
 
     def native(self, scene: SceneSpec, num_worlds: int, num_frames: int) -> _WarpRollout:
