@@ -80,6 +80,26 @@ class OptimConfig:
     w_reach: float = 0.01
     arm_base_pose: tuple[float, ...] | None = None
     tcp_in_rigid: tuple[float, ...] = arm.TCP_IN_RIGID
+    # Which optimiser solves an interaction stage (``smdjax.optim.get_optimizer``): "gradient"
+    # (this module), "cem" (sampling over the same waypoint offsets, ``smdjax.optim.sampling``) or
+    # "rekep" (ReKep's solver over the subgoal pose, no physics, ``smdjax.optim.rekep``).
+    method: str = "gradient"
+    # CEM: ``steps`` iterations, population = the rollout's worlds (``restarts``); the elites are
+    # the best ``cem_elite_fraction`` of it; the sampling std starts at ``cem_std_position`` [m] /
+    # ``cem_std_rotation`` [rad] per waypoint offset, never falls below ``cem_min_std``, and each
+    # update keeps ``cem_momentum`` of the old mean and std.
+    cem_elite_fraction: float = 0.2
+    cem_std_position: float = 0.03
+    cem_std_rotation: float = 0.15
+    cem_min_std: float = 0.002
+    cem_momentum: float = 0.2
+    # ReKep: scipy dual_annealing with at most ``rekep_maxfun`` objective calls, its local search
+    # SLSQP with ``rekep_maxiter`` iterations; the subgoal's position is searched in the box around
+    # the current pose and the held deformable keypoints, padded by the rigid keypoints' reach from
+    # the body origin plus ``rekep_position_margin`` [m]; the rotation vector in [-pi, pi]^3.
+    rekep_maxfun: int = 5000
+    rekep_maxiter: int = 200
+    rekep_position_margin: float = 0.05
 
     def __post_init__(self):
         # command-line lists become tuples (the config stays hashable)
@@ -207,6 +227,17 @@ class OptimResult:
     terms_history: list
     wall_time: float
     skipped_steps: int = 0
+    # Simulation work of the optimiser (``None``: not counted; ``smdjax.optim.get_optimizer`` fills
+    # them for every method). A world-rollout is one world of one rollout call over the horizon;
+    # a gradient rollout (forward and backward through the simulator) counts once, in
+    # ``gradient_rollouts``, a forward-only one in ``forward_rollouts``; ``rollouts`` is their sum
+    # and ``substeps`` is ``rollouts`` times the scene's substeps per frame times the frames.
+    # ``objective_evaluations``: loss evaluations without physics (ReKep's solver).
+    rollouts: int | None = None
+    forward_rollouts: int | None = None
+    gradient_rollouts: int | None = None
+    substeps: int | None = None
+    objective_evaluations: int | None = None
 
 
 def make_optimizer(config: OptimConfig) -> optax.GradientTransformation:
