@@ -1,0 +1,300 @@
+"""Episodes of an evaluation: one spec per (method, task, seed), one JSON per finished episode, Ray fan-out.
+
+* :class:`EpisodeSpec`: the full episode config of one method on one instance, with a fingerprint.
+* :class:`EpisodeStore`: ``<out>/episodes/<task>/<method>/seed-<seed>.json``, written atomically
+  (temporary file + ``os.replace``) the moment an episode finishes; on a rerun, stored episodes are
+  loaded, an unreadable file is named and its episode run again, and a file made with another
+  config raises (use another output directory, or ``rerun_stale``).
+* :func:`run_episodes`: the episodes not stored yet, in-process (``workers=0``) or one Ray task each
+  (``ray.init()`` on ``workers`` local cores, or joining the cluster at ``address``). An exception
+  inside an episode is a failure with its module and cause; a worker that dies or is killed loses
+  only its episode, recorded as a failure (module ``other``) with Ray's reason. A tqdm bar counts
+  episodes.
+
+An episode function maps the episode config (a plain dict, as Hydra gives it) to an
+``EpisodeRecord`` (:func:`smdjax.pipeline.run_episode` behind :func:`smdjax.runner.episode_config`
+by default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import socket
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from .methods import Method, switch_report_problem
+
+#: Exception classes whose module of the paper's error breakdown is known (by class name, so the
+#: harness imports none of them).
+FAILURE_MODULES = {
+    "DegenerateKeypointsError": "sparse",
+    "TransferError": "dense",
+    "OptimizationError": "optimization",
+    "PlanningError": "plan",
+    "PlanParseError": "plan",
+    "StageDataError": "plan",
+    "StageResolutionError": "plan",
+}
+
+#: Local Ray's object store [bytes]: episode results are small (a rollout is a few MB at most).
+LOCAL_OBJECT_STORE_BYTES = 256 * 1024**2
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode: ``method`` on ``task`` instance ``seed`` with the full episode ``config``.
+
+    ``switches``: the method's switches (checked against the episode's report afterwards).
+    """
+
+    method: str
+    task: str
+    seed: int
+    config: dict
+    switches: dict
+
+    @property
+    def id(self) -> str:
+        return f"{self.task}/{self.method}/seed-{self.seed}"
+
+    @property
+    def fingerprint(self) -> str:
+        text = json.dumps(self.config, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def make_specs(methods: dict[str, Method], task_configs: dict[str, dict], seeds: Iterable[int]) -> list[EpisodeSpec]:
+    """Specs of ``methods x tasks x seeds``; ``task_configs[task]`` is that task's base episode config."""
+    from .methods import merge
+
+    specs = []
+    for task, base in task_configs.items():
+        for method in methods.values():
+            config = merge(base, method.overrides)
+            for seed in seeds:
+                specs.append(EpisodeSpec(method.name, task, int(seed), dict(config, seed=int(seed)), method.switches))
+    return specs
+
+
+def _failure_module(err: BaseException) -> str:
+    module = getattr(err, "failure_module", None)
+    if module:
+        return str(module)
+    for cls in type(err).__mro__:
+        if cls.__name__ in FAILURE_MODULES:
+            return FAILURE_MODULES[cls.__name__]
+    return "other"
+
+
+def default_episode(config: dict):
+    """The main job's episode: ``run_episode(episode_config(config))``."""
+    from ..pipeline import run_episode
+    from ..runner import episode_config
+
+    return run_episode(episode_config(config))
+
+
+def rollout_arrays(record) -> dict | None:
+    """What a rollout GIF needs from an episode record (numpy arrays), or ``None``."""
+    import numpy as np
+
+    try:
+        return {
+            "executed_trajectory": np.asarray(record.executed_trajectory, np.float32),
+            "executed_poses": np.asarray(record.executed_poses, np.float32),
+            "rigid_surface_points": np.asarray(record.instance.scene.rigid.surface_points, np.float32),
+        }
+    except AttributeError:
+        return None
+
+
+def execute(spec: EpisodeSpec, episode_fn: Callable | None = None) -> dict:
+    """Run one episode; never raises for a failure inside it. Returns the episode's result:
+    ``{"summary": ..., "rollout": arrays or None, "completed": the episode returned, "worker": {...}}``."""
+    t0 = time.perf_counter()
+    rollout = None
+    completed = False
+    try:
+        record = (episode_fn or default_episode)(spec.config)
+        summary = dict(record.summary)
+        rollout = rollout_arrays(record)
+        completed = True
+    except Exception as err:  # a crash is the episode's failure, with its module and cause
+        summary = {
+            "task": spec.task,
+            "seed": spec.seed,
+            "success": False,
+            "failure_module": _failure_module(err),
+            "failure": f"{type(err).__name__}: {err}",
+            "traceback": traceback.format_exc(limit=20),
+            "wall_time_s": time.perf_counter() - t0,
+        }
+    worker = {"host": socket.gethostname(), "pid": os.getpid()}
+    return {"summary": summary, "rollout": rollout, "completed": completed, "worker": worker}
+
+
+def lost_episode(spec: EpisodeSpec, err: BaseException) -> dict:
+    """The result of an episode whose worker died, was killed or could not run it."""
+    return {
+        "summary": {
+            "task": spec.task,
+            "seed": spec.seed,
+            "success": False,
+            "failure_module": "other",
+            "failure": f"worker lost: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
+        },
+        "rollout": None,
+        "completed": False,
+        "worker": None,
+    }
+
+
+class EpisodeStore:
+    """Episode files under ``<root>/episodes`` (see module docstring)."""
+
+    def __init__(self, root: str | Path, rerun_stale: bool = False, say: Callable[[str], None] = print):
+        self.root = Path(root)
+        self.rerun_stale = rerun_stale
+        self.say = say
+
+    def path(self, spec: EpisodeSpec) -> Path:
+        return self.root / "episodes" / spec.task / spec.method / f"seed-{spec.seed}.json"
+
+    def load(self, spec: EpisodeSpec) -> dict | None:
+        """The stored episode of ``spec``, or ``None`` to run it (missing, unreadable, stale + rerun_stale)."""
+        path = self.path(spec)
+        if not path.is_file():
+            return None
+        try:
+            stored = json.loads(path.read_text())
+            stored["summary"]["success"]  # noqa: B018 -- a file without a summary is unreadable too
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            self.say(f"unreadable episode file {path} ({type(err).__name__}: {err}); running it again")
+            return None
+        if stored.get("fingerprint") != spec.fingerprint:
+            if self.rerun_stale:
+                self.say(f"{path} was made with another config; running it again (rerun_stale)")
+                return None
+            raise ValueError(
+                f"{path} was made with another episode config than this run's; use another output_dir, "
+                "remove the file, or pass eval.rerun_stale=true"
+            )
+        return stored
+
+    def write(self, spec: EpisodeSpec, result: dict, method: Method) -> dict:
+        """Write the episode's JSON atomically; returns the stored record."""
+        summary = result["summary"]
+        # an episode that ran to its end must have run the method's switches; one that raised or
+        # whose worker was lost is the method's failure either way
+        problem = switch_report_problem(method, summary) if result.get("completed") else None
+        record = {
+            "id": spec.id,
+            "method": spec.method,
+            "task": spec.task,
+            "seed": spec.seed,
+            "fingerprint": spec.fingerprint,
+            "config": spec.config,
+            "switches": spec.switches,
+            "valid": problem is None,
+            "invalid_reason": problem,
+            "worker": result.get("worker"),
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "summary": summary,
+        }
+        path = self.path(spec)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "w") as f:
+            f.write(json.dumps(record, indent=1, default=str))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        return record
+
+
+def _start_ray(workers: int, address: str | None):
+    import ray
+
+    if ray.is_initialized():
+        return ray, False
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(
+            num_cpus=workers,
+            include_dashboard=False,
+            object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+            log_to_driver=False,
+        )
+    return ray, True
+
+
+def run_episodes(
+    specs: list[EpisodeSpec],
+    methods: dict[str, Method],
+    store: EpisodeStore,
+    workers: int = 0,
+    address: str | None = None,
+    episode_fn: Callable | None = None,
+    on_result: Callable[[dict, dict | None], None] | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """Run every spec not in ``store``; returns all records (stored and new) in ``specs`` order.
+
+    ``on_result(record, rollout_arrays)`` is called in this process as each new episode is stored.
+    ``workers=0`` and no ``address``: in-process, one after another. Otherwise one Ray task per
+    episode (``num_cpus=1``, no retries).
+    """
+    from tqdm import tqdm
+
+    if workers < 0:
+        raise ValueError(f"eval.workers must be >= 0, got {workers}")
+    records: dict[str, dict] = {}
+    todo = []
+    for spec in specs:
+        stored = store.load(spec)
+        if stored is None:
+            todo.append(spec)
+        else:
+            records[spec.id] = stored
+    bar = tqdm(total=len(specs), initial=len(records), desc="episodes", disable=not progress)
+    successes = sum(bool(r["summary"].get("success")) for r in records.values())
+
+    def finish(spec: EpisodeSpec, result: dict) -> None:
+        nonlocal successes
+        record = store.write(spec, result, methods[spec.method])
+        records[spec.id] = record
+        successes += bool(record["summary"].get("success"))
+        if on_result is not None:
+            on_result(record, result.get("rollout"))
+        bar.update(1)
+        bar.set_postfix_str(f"{successes} ok; last {spec.id}: {'ok' if record['summary'].get('success') else 'FAIL'}")
+
+    if todo and workers == 0 and not address:
+        for spec in todo:
+            finish(spec, execute(spec, episode_fn))
+    elif todo:
+        ray, started = _start_ray(workers, address)
+        try:
+            remote = ray.remote(num_cpus=1, max_retries=0)(execute)
+            pending = {remote.remote(spec, episode_fn): spec for spec in todo}
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    spec = pending.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except Exception as err:  # worker died, killed, out of memory, or unpicklable
+                        result = lost_episode(spec, err)
+                    finish(spec, result)
+        finally:
+            if started:
+                ray.shutdown()
+    bar.close()
+    return [records[spec.id] for spec in specs]
