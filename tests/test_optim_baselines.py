@@ -148,3 +148,18 @@ def test_unknown_method_and_small_cem_population_are_clear_errors():
         get_optimizer("mppi")
     with pytest.raises(ValueError, match="population of at least 4"):
         _run("cem", tiny_scene(), 2, OptimConfig(method="cem", steps=1, num_waypoints=2, restarts=2))
+
+
+def test_work_summary_sums_counters_and_keeps_unknown_as_none():
+    from types import SimpleNamespace
+
+    from smdjax.optim import WORK_COUNTERS, work_summary
+
+    zero = dict.fromkeys(WORK_COUNTERS, 0)
+    plan = SimpleNamespace(**{**zero, "rollouts": 80, "gradient_rollouts": 80, "substeps": 38400})
+    replan = SimpleNamespace(**{**zero, "rollouts": 20, "gradient_rollouts": 20, "substeps": 4800})
+    total = work_summary([plan, replan])
+    assert total["optimizer_rollouts"] == 100 and total["optimizer_gradient_rollouts"] == 100
+    assert total["optimizer_substeps"] == 43200 and total["optimizer_forward_rollouts"] == 0
+    uncounted = SimpleNamespace(**dict.fromkeys(WORK_COUNTERS, None))
+    assert work_summary([plan, uncounted])["optimizer_rollouts"] is None

@@ -20,19 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from ..features import GENERIC_FEATURE_NAME
+from ..optim import WORK_COUNTERS
 from .stats import success_rate
 
 DEVELOPMENT_SEEDS_BELOW = 1000
 HELD_OUT_SEEDS_FROM = 10000
 
-#: Summary keys of the optimiser's work per episode (sums over the episode's stages and re-plans).
-WORK_KEYS = (
-    "optimizer_rollouts",
-    "optimizer_forward_rollouts",
-    "optimizer_gradient_rollouts",
-    "optimizer_substeps",
-    "optimizer_objective_evaluations",
-)
+#: Summary keys of the optimiser's work per episode (sums over the episode's stages and re-plans,
+#: :func:`smdjax.optim.work_summary`).
+WORK_KEYS = tuple(f"optimizer_{name}" for name in WORK_COUNTERS)
 #: Other per-episode numbers averaged per cell (where the summary has them).
 MEAN_KEYS = (
     "wall_time_s",

@@ -18,7 +18,7 @@ counters (``rollouts``, ``forward_rollouts``, ``gradient_rollouts``, ``substeps`
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 from .gradient import (
     KeypointProblem,
@@ -70,6 +70,21 @@ OPTIMIZERS = {
 }
 
 
+#: OptimResult work counters, summed per episode by :func:`work_summary`.
+WORK_COUNTERS = ("rollouts", "forward_rollouts", "gradient_rollouts", "substeps", "objective_evaluations")
+
+
+def work_summary(results: Iterable[OptimResult]) -> dict:
+    """``{"optimizer_<counter>": sum over results}`` of an episode's stage optimisations (the keys
+    the evaluation reads); a counter any result did not fill (``None``) is ``None``."""
+    results = list(results)
+    out = {}
+    for name in WORK_COUNTERS:
+        values = [getattr(r, name) for r in results]
+        out[f"optimizer_{name}"] = None if any(v is None for v in values) else int(sum(values))
+    return out
+
+
 def get_optimizer(name: str) -> Optimizer:
     """The optimiser registered as ``name`` (``optim.method``); a clear error for an unknown name."""
     if name not in OPTIMIZERS:
@@ -79,6 +94,7 @@ def get_optimizer(name: str) -> Optimizer:
 
 __all__ = [
     "OPTIMIZERS",
+    "WORK_COUNTERS",
     "KeypointProblem",
     "OptimConfig",
     "OptimResult",
@@ -96,4 +112,5 @@ __all__ = [
     "stage_loss",
     "substeps_per_rollout",
     "waypoint_frames",
+    "work_summary",
 ]
