@@ -318,3 +318,18 @@ def test_generic_pairs_follow_descriptors_not_distances():
     # each rigid keypoint is paired with the deformable keypoint at the same place of the shape
     np.testing.assert_allclose(kd[corr.deformable_indices] - kr[corr.rigid_indices], [[1.0, 0.0, 0.0]] * 4, atol=1e-9)
     np.testing.assert_allclose(corr.demo_distances, 1.0, atol=1e-9)
+
+
+def test_an_episode_error_keeps_its_module_and_the_summary_so_far(tmp_path):
+    from smdjax.errors import EpisodeError
+
+    def failing(config):
+        err = EpisodeError("rigid_tracking", "the tool left the cameras' view")
+        err.summary = {"task": "racket", "seed": config["seed"], "transfer_method": "dense", "wall_time_s": 12.5}
+        raise err
+
+    methods, specs = _specs([10000], names=("ours",))
+    (record,) = run_episodes(specs, methods, EpisodeStore(tmp_path), episode_fn=failing, progress=False)
+    s = record["summary"]
+    assert (s["failure_module"], s["transfer_method"], s["wall_time_s"]) == ("rigid_tracking", "dense", 12.5)
+    assert s["failure"] == "EpisodeError: the tool left the cameras' view" and record["valid"]

@@ -122,6 +122,33 @@ def tables_markdown(results: dict, cfg: dict, methods: dict[str, Method], cells:
     return "\n\n".join(parts) + "\n"
 
 
+def _episode_specs(cfg: dict, methods: dict[str, Method], cells: dict, task_configs: dict, seeds) -> list:
+    """Specs of every cell, each method checked against the episode switches first."""
+    missing = [t for t in cells if t not in task_configs]
+    if missing:
+        raise ValueError(f"no task config composed for tasks {missing}")
+    specs = []
+    for task, names in cells.items():
+        chosen = {n: methods[n] for n in names}
+        base = episode_base(task_configs[task])
+        preflight(chosen, base)
+        specs += make_specs(chosen, {task: base}, seeds)
+    return specs
+
+
+def _write_outputs(out: Path, results: dict, cfg: dict, methods: dict[str, Method], cells: dict) -> str:
+    """results.json, tables.md and success_rates.png; returns the tables' markdown."""
+    from . import report
+
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / "results.json", results)
+    markdown = tables_markdown(results, cfg, methods, cells)
+    (out / "tables.md").write_text(markdown)
+    ran = [n for n in methods if any(n in names for names in cells.values())]
+    report.bar_chart(results, ran, list(cells), {n: m.label for n, m in methods.items()}, out / "success_rates.png")
+    return markdown
+
+
 def evaluate_from_config(
     cfg: dict, task_configs: dict[str, dict], episode_fn: Callable | None = None, progress: bool = True
 ) -> dict:
@@ -145,31 +172,21 @@ def evaluate_from_config(
 
     methods = parse_methods(cfg["methods"])
     cells = suite_cells(cfg, methods)
-    missing = [t for t in cells if t not in task_configs]
-    if missing:
-        raise ValueError(f"no task config composed for tasks {missing}")
     ev = cfg.get("eval") or {}
     seeds = range(int(cfg["first_seed"]), int(cfg["first_seed"]) + int(cfg["episodes"]))
-    write_docs = ev.get("write_docs")
-    write_docs = cfg.get("suite") == "paper" if write_docs is None else bool(write_docs)
+    write_docs = cfg.get("suite") == "paper" if ev.get("write_docs") is None else bool(ev["write_docs"])
     if write_docs and report.seed_set(seeds) != "held_out":
         raise ProtocolError(
             f"refusing to write {ev.get('docs')}: reported tables come from held-out seeds (>= "
             f"{HELD_OUT_SEEDS_FROM}), this run uses {seeds.start}-{seeds.stop - 1}"
         )
-    specs = []
-    for task, names in cells.items():
-        chosen = {n: methods[n] for n in names}
-        base = episode_base(task_configs[task])
-        preflight(chosen, base)
-        specs += make_specs(chosen, {task: base}, seeds)
+    specs = _episode_specs(cfg, methods, cells, task_configs, seeds)
     out = Path(cfg["output_dir"])
     store = EpisodeStore(out, rerun_stale=bool(ev.get("rerun_stale", False)))
-    gifs = report.GifKeeper(out) if ev.get("gifs", True) else None
     if ev.get("run", True):
-        records = run_episodes(
-            specs, methods, store, int(ev.get("workers", 0)), ev.get("address"), episode_fn, gifs, progress
-        )
+        gifs = report.GifKeeper(out) if ev.get("gifs", True) else None
+        workers, address = int(ev.get("workers", 0)), ev.get("address")
+        records = run_episodes(specs, methods, store, workers, address, episode_fn, gifs, progress)
     else:
         records = [r for r in (store.load(s) for s in specs) if r is not None]
     results = aggregate(records, {n: m.label for n, m in methods.items()})
@@ -182,19 +199,14 @@ def evaluate_from_config(
         "stored_episodes": len(records),
         "planned_episodes": len(specs),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "results.json", results)
-    markdown = tables_markdown(results, cfg, methods, cells)
-    (out / "tables.md").write_text(markdown)
-    ran = [n for n in methods if any(n in names for names in cells.values())]
-    report.bar_chart(results, ran, list(cells), {n: m.label for n, m in methods.items()}, out / "success_rates.png")
+    markdown = _write_outputs(out, results, cfg, methods, cells)
     if write_docs:
         write_docs_section(ev["docs"], markdown, results)
     if results["invalid_episodes"]:
+        first = results["invalid_episodes"][0]
         raise EvaluationError(
             f"{len(results['invalid_episodes'])} episodes did not run their method and are not counted "
-            f"(first: {results['invalid_episodes'][0]['id']}: {results['invalid_episodes'][0]['reason']}); "
-            f"see {out / 'results.json'}"
+            f"(first: {first['id']}: {first['reason']}); see {out / 'results.json'}"
         )
     return results
 

@@ -43,7 +43,7 @@ def _fps_order(points: np.ndarray, count: int) -> np.ndarray:
 
 def _correspondences(rigid_idx, deform_idx, kr, kd, rigid_body, tau) -> sparse.SparseCorrespondences:
     head = min(PLANE_CANDIDATES, rigid_idx.size)
-    plane = sparse._best_plane_triple(kr[rigid_idx[:head]], kd[deform_idx[:head]])
+    plane = sparse.best_plane_triple(kr[rigid_idx[:head]], kd[deform_idx[:head]])
     return sparse.SparseCorrespondences(
         rigid_indices=rigid_idx.astype(np.int32),
         deformable_indices=deform_idx.astype(np.int32),

@@ -31,7 +31,7 @@ from pathlib import Path
 from .methods import Method, switch_report_problem
 
 #: Exception classes whose module of the paper's error breakdown is known (by class name, so the
-#: harness imports none of them).
+#: harness imports none of them), for errors that do not carry ``failure_module`` (smdjax.errors).
 FAILURE_MODULES = {
     "DegenerateKeypointsError": "sparse",
     "TransferError": "dense",
@@ -83,8 +83,10 @@ def make_specs(methods: dict[str, Method], task_configs: dict[str, dict], seeds:
 
 
 def _failure_module(err: BaseException) -> str:
+    from ..errors import FAILURE_MODULES as KNOWN
+
     module = getattr(err, "failure_module", None)
-    if module:
+    if module in KNOWN:
         return str(module)
     for cls in type(err).__mro__:
         if cls.__name__ in FAILURE_MODULES:
@@ -126,15 +128,15 @@ def execute(spec: EpisodeSpec, episode_fn: Callable | None = None) -> dict:
         rollout = rollout_arrays(record)
         completed = True
     except Exception as err:  # a crash is the episode's failure, with its module and cause
-        summary = {
-            "task": spec.task,
-            "seed": spec.seed,
-            "success": False,
-            "failure_module": _failure_module(err),
-            "failure": f"{type(err).__name__}: {err}",
-            "traceback": traceback.format_exc(limit=20),
-            "wall_time_s": time.perf_counter() - t0,
-        }
+        # the pipeline attaches the summary so far to its EpisodeError (smdjax.errors)
+        summary = dict(getattr(err, "summary", None) or {"task": spec.task, "seed": spec.seed})
+        summary.update(
+            success=False,
+            failure_module=_failure_module(err),
+            failure=f"{type(err).__name__}: {err}",
+            traceback=traceback.format_exc(limit=20),
+            wall_time_s=summary.get("wall_time_s", time.perf_counter() - t0),
+        )
     worker = {"host": socket.gethostname(), "pid": os.getpid()}
     return {"summary": summary, "rollout": rollout, "completed": completed, "worker": worker}
 
