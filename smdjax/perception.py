@@ -22,9 +22,13 @@ import dataclasses
 
 import numpy as np
 
-from .tasks.common import compose as pose_compose
-from .tasks.common import inverse as pose_inverse
-from .tasks.common import matrix_to_quat_np, quat_rotate_np, yaw_quat
+from . import geometry_np
+from .geometry_np import pose_compose, pose_inverse
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    """xyzw quaternion of a rotation by ``yaw`` [rad] about +z."""
+    return geometry_np.quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), float(yaw))
 
 
 class PerceptionError(ValueError):
@@ -51,7 +55,7 @@ class PlanarBox:
 
     def pose(self, z: float = 0.0) -> np.ndarray:
         """``(7,)`` pose of the box's centre at height ``z``, +x along the heading."""
-        return np.concatenate([[self.centre[0], self.centre[1], z], yaw_quat(self.yaw)])
+        return np.concatenate([[self.centre[0], self.centre[1], z], _yaw_quat(self.yaw)])
 
 
 def planar_box(
@@ -89,12 +93,6 @@ def extent_box(points: np.ndarray, trim: float = 0.005) -> tuple[np.ndarray, np.
     return np.quantile(pts, trim, axis=0), np.quantile(pts, 1.0 - trim, axis=0)
 
 
-def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``points (N, 3)`` moved by ``pose (7,)``."""
-    pose = np.asarray(pose, np.float64)
-    return quat_rotate_np(pose[3:], np.asarray(points, np.float64)) + pose[:3]
-
-
 def body_cloud(percepts, poses=None, max_points: int = 4000, seed: int = 0) -> np.ndarray:
     """The tool's observed points in its own frame, ``(N, 3)`` [m], accumulated over ``percepts``.
 
@@ -109,20 +107,11 @@ def body_cloud(percepts, poses=None, max_points: int = 4000, seed: int = 0) -> n
         pose = np.asarray(p.tool_pose if poses is None else poses[i], np.float64)
         pts = np.asarray(p.clouds["rigid"], np.float64).reshape(-1, 3)
         if pts.shape[0]:
-            chunks.append(transform(pose_inverse(pose), pts))
+            chunks.append(geometry_np.transform_points(pose_inverse(pose), pts))
     cloud = _require(np.concatenate(chunks) if chunks else np.zeros((0, 3)), 20, "tool cloud")
     if cloud.shape[0] > max_points:
         cloud = cloud[np.random.default_rng(seed).choice(cloud.shape[0], max_points, replace=False)]
     return cloud
-
-
-def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation ``(3, 3)`` and translation ``(3,)`` minimising ``|R a + t - b|`` (rows matched)."""
-    ca, cb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, cb - r @ ca
 
 
 def nearest_points(query: np.ndarray, points: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
@@ -170,22 +159,23 @@ def register_rigid(
     centroid = obs.mean(0)
     best = None
     for deg in yaw_candidates_deg:
-        turn = np.concatenate([[0.0, 0.0, 0.0], yaw_quat(np.deg2rad(deg))])
+        turn = np.concatenate([[0.0, 0.0, 0.0], _yaw_quat(np.deg2rad(deg))])
         shift = np.concatenate([centroid, [0.0, 0.0, 0.0, 1.0]])
         pose = pose_compose(pose_compose(shift, turn), pose_compose(pose_inverse(shift), np.asarray(initial_pose)))
         # put the model's centroid where the observed one is before the first iteration
-        placed = transform(pose, model)
+        placed = geometry_np.transform_points(pose, model)
         pose = pose_compose(np.concatenate([centroid - placed.mean(0), [0, 0, 0, 1.0]]), pose)
         for _ in range(iterations):
-            world_model = transform(pose, model)
+            world_model = geometry_np.transform_points(pose, model)
             idx, dist = nearest_points(obs, world_model)
             keep = dist <= np.quantile(dist, 1.0 - trim)
-            r, t = _kabsch(world_model[idx[keep]], obs[keep])
-            pose = pose_compose(np.concatenate([t, matrix_to_quat_np(r)]), pose)
-        _, dist = nearest_points(obs, transform(pose, model))
+            pose = pose_compose(geometry_np.fit_rigid_transform(world_model[idx[keep]], obs[keep]), pose)
+        _, dist = nearest_points(obs, geometry_np.transform_points(pose, model))
         keep = dist <= np.quantile(dist, 1.0 - trim)
         rms = float(np.sqrt(np.mean(dist[keep] ** 2)))
-        if best is None or rms < best.rms:
+        # a clearly better fit only: a symmetric tool (a book) fits equally well turned by 180 degrees,
+        # and the first candidate (the prior's heading) should win such ties
+        if best is None or rms < 0.9 * best.rms:
             best = Registration(
                 pose=pose.astype(np.float64), rms=rms, inlier_share=float(np.mean(dist <= inlier_distance))
             )

@@ -18,10 +18,10 @@ import json
 
 import numpy as np
 
-from ..meshes import matrix_to_quat_np
+from .. import geometry_np
 from ..scenes import data_path
 from ..scenes.cloth import ClothMesh
-from ..scenes.primitives import quat_mul, quat_rotate_np, sample_uniform, transform_points_np
+from ..scenes.primitives import sample_uniform
 
 # Trimmed rigid fit of a deformable's frame: share of worst-fitting points dropped, refits.
 FIT_TRIM = 0.3
@@ -61,26 +61,15 @@ def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([0.0, 0.0, np.sin(0.5 * yaw), np.cos(0.5 * yaw)])
 
 
-def pose(position, quat) -> np.ndarray:
-    """``(7,)`` pose from a position [m] and an xyzw quaternion."""
-    q = np.asarray(quat, np.float64)
-    return np.concatenate([np.asarray(position, np.float64), q / np.linalg.norm(q)])
-
-
-def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose product ``a * b`` (apply ``b`` then ``a``)."""
-    return pose(quat_rotate_np(a[3:], b[:3]) + a[:3], quat_mul(a[3:], b[3:]))
-
-
-def inverse(a: np.ndarray) -> np.ndarray:
-    """Inverse of a pose."""
-    qc = a[3:] * np.array([-1.0, -1.0, -1.0, 1.0])
-    return pose(-quat_rotate_np(qc, a[:3]), qc)
-
-
-def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
-    """``(3, 3)`` rotation matrix of an xyzw quaternion."""
-    return np.stack([quat_rotate_np(q, e) for e in np.eye(3)], axis=1)
+# The numpy pose math lives in smdjax.geometry_np; these are the names the task modules use.
+pose = geometry_np.pose_from
+compose = geometry_np.pose_compose
+inverse = geometry_np.pose_inverse
+quat_mul = geometry_np.quat_multiply
+quat_rotate_np = geometry_np.quat_rotate
+quat_to_matrix_np = geometry_np.quat_to_matrix
+matrix_to_quat_np = geometry_np.matrix_to_quat
+transform_points_np = geometry_np.transform_points
 
 
 def smoothstep(n: int) -> np.ndarray:
@@ -145,14 +134,6 @@ def grasp_schedule(rest: np.ndarray, keyframes: list) -> np.ndarray:
     return np.asarray(rows, np.float32)
 
 
-def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ca, cb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return r, cb - r @ ca
-
-
 def lift_targets(
     instance, num_frames: int, height: float, pull: float = 0.0, frame_quat: np.ndarray | None = None
 ) -> np.ndarray:
@@ -181,12 +162,12 @@ def fit_frame(
     a = np.asarray(rest_local, np.float64)
     b = np.asarray(current, np.float64)
     keep = np.arange(a.shape[0])
-    r, t = _kabsch(a, b)
+    r, t = geometry_np.kabsch(a, b)
     for _ in range(iterations):
         resid = np.linalg.norm(a @ r.T + t - b, axis=1)
         n_keep = max(3, int(round((1.0 - trim) * a.shape[0])))
         keep = np.argsort(resid, kind="stable")[:n_keep]
-        r, t = _kabsch(a[keep], b[keep])
+        r, t = geometry_np.kabsch(a[keep], b[keep])
     return pose(t, matrix_to_quat_np(r))
 
 
@@ -259,40 +240,47 @@ def generic_rigid_regions(surface_points: np.ndarray, count: int = GENERIC_GRASP
 
 
 def require_regions(task: str, mesh: ClothMesh, names) -> None:
-    """Raise a clear error if a (user) deformable lacks regions the task's demonstration needs."""
-    missing = [n for n in names if n not in mesh.regions]
+    """Raise a clear error if a (user) deformable lacks regions the task's demonstration needs,
+    saying which were found and how to set the missing ones."""
+    missing = [n for n in names if n not in mesh.regions or len(mesh.regions[n]) == 0]
     if missing:
+        found = sorted(n for n, ids in mesh.regions.items() if len(ids))
         raise ValueError(
-            f"{task}: the deformable mesh has no region(s) {missing} (it has {sorted(mesh.regions)}); the "
-            f"scripted demonstration needs them: use the procedural {task} deformable or add these regions"
+            f"{task}: the deformable mesh has no region(s) {missing} (found: {found}). On an open mesh "
+            "the regions opening, opening_top, opening_bottom, closed_end, top, bottom, front and back are "
+            "found automatically (the longest boundary loop is the opening); set the others in the task "
+            f"config: task_config.deformable_mesh.regions.{missing[0]}=[vertex ids of the file] or "
+            f"{{box: [[x0, y0, z0], [x1, y1, z1]]}} in metres (docs/tasks.md, 'User objects')"
         )
 
 
-def user_meshes(cfg: dict, seed: int):
+def user_meshes(cfg: dict, seed: int, reference_rigid=None):
     """User mesh hooks: ``(rigid RigidSpec | None, cloth ClothMesh | None)`` from ``cfg``.
 
-    ``cfg["rigid_mesh"]`` / ``cfg["deformable_mesh"]``: ``None`` or a path, or a dict
-    ``{"path", "units", "up_axis", ...}`` (see :mod:`smdjax.meshes`).
+    ``cfg["rigid_mesh"]`` / ``cfg["deformable_mesh"]``: ``None``, a path, or a dict with the keys of
+    :data:`smdjax.meshes.RIGID_MESH_OPTIONS` / :data:`~smdjax.meshes.DEFORMABLE_MESH_OPTIONS`
+    (unknown keys are rejected by name). ``reference_rigid``: the task's procedural rigid body of
+    this instance (a :class:`~smdjax.sim.base.RigidSpec`); a user rigid mesh is registered to its
+    surface points (``align``, default ``"reference"``; see :func:`smdjax.meshes.align_rigid_mesh`).
     """
     from .. import meshes
 
-    def spec(entry):
-        if entry is None:
-            return None
-        if isinstance(entry, (str, bytes)) or hasattr(entry, "__fspath__"):
-            entry = {"path": entry}
-        entry = dict(entry)
-        path = entry.pop("path")
-        units, up = entry.pop("units", "m"), entry.pop("up_axis", "z")
-        return meshes.load_mesh(
-            path, units=units, up_axis=up, drop_degenerate=entry.pop("drop_degenerate", False)
-        ), entry
+    def load(entry, kind):
+        spec = meshes.check_mesh_spec(entry, kind)
+        if spec is None:
+            return None, {}
+        options = {k: spec.pop(k) for k in meshes.LOAD_OPTIONS[1:] if k in spec}
+        return meshes.load_mesh(spec.pop("path"), **options), spec
 
     rigid = cloth = None
-    r = spec(cfg.get("rigid_mesh"))
-    if r is not None:
-        rigid = meshes.rigid_from_mesh(r[0], seed=seed, **r[1])
-    d = spec(cfg.get("deformable_mesh"))
-    if d is not None:
-        cloth = meshes.cloth_from_mesh(d[0], **d[1])
+    mesh, options = load(cfg.get("rigid_mesh"), "rigid")
+    if mesh is not None:
+        reference = None if reference_rigid is None else np.asarray(reference_rigid.surface_points)
+        mesh, _ = meshes.align_rigid_mesh(
+            mesh, reference, options.pop("align", "reference"), options.pop("rotate_deg", (0.0, 0.0, 0.0)), seed
+        )
+        rigid = meshes.rigid_from_mesh(mesh, recenter=False, seed=seed, **options)
+    mesh, options = load(cfg.get("deformable_mesh"), "deformable")
+    if mesh is not None:
+        cloth = meshes.cloth_from_mesh(mesh, **options)
     return rigid, cloth
