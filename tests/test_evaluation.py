@@ -333,3 +333,9 @@ def test_an_episode_error_keeps_its_module_and_the_summary_so_far(tmp_path):
     s = record["summary"]
     assert (s["failure_module"], s["transfer_method"], s["wall_time_s"]) == ("rigid_tracking", "dense", 12.5)
     assert s["failure"] == "EpisodeError: the tool left the cameras' view" and record["valid"]
+
+
+def test_preflight_validates_each_methods_whole_config():
+    methods = parse_methods({"few_worlds": {"overrides": {"optim": {"restarts": 0}}}})
+    with pytest.raises(MethodError, match=r"few_worlds: its episode config is invalid \(optim.restarts=0"):
+        preflight(methods, _base_config())

@@ -19,11 +19,10 @@ method); the demonstration is the config's ``demo.seed``.
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 
+from ..io import write_json_atomic
 from .baselines import dense_all_correspondences, generic_sparse_correspondences
 from .harness import EpisodeSpec, EpisodeStore, execute, make_specs, run_episodes
 from .methods import SWITCHES, Method, MethodError, merge, parse_methods, preflight, select
@@ -88,12 +87,6 @@ def suite_cells(cfg: dict, methods: dict[str, Method]) -> dict[str, list[str]]:
     return cells
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
-
-
 def tables_markdown(results: dict, cfg: dict, methods: dict[str, Method], cells: dict[str, list[str]]) -> str:
     """The markdown tables of an evaluation (baselines, ablations, generalisation, gradient vs sampling)."""
     from . import report
@@ -141,7 +134,7 @@ def _write_outputs(out: Path, results: dict, cfg: dict, methods: dict[str, Metho
     from . import report
 
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "results.json", results)
+    write_json_atomic(out / "results.json", results)
     markdown = tables_markdown(results, cfg, methods, cells)
     (out / "tables.md").write_text(markdown)
     ran = [n for n in methods if any(n in names for names in cells.values())]

@@ -2,7 +2,7 @@
 
 * :class:`EpisodeSpec`: the full episode config of one method on one instance, with a fingerprint.
 * :class:`EpisodeStore`: ``<out>/episodes/<task>/<method>/seed-<seed>.json``, written atomically
-  (temporary file + ``os.replace``) the moment an episode finishes; on a rerun, stored episodes are
+  (:func:`smdjax.io.write_json_atomic`) the moment an episode finishes; on a rerun, stored episodes are
   loaded, an unreadable file is named and its episode run again, and a file made with another
   config raises (use another output directory, or ``rerun_stale``).
 * :func:`run_episodes`: the episodes not stored yet, in-process (``workers=0``) or one Ray task each
@@ -12,8 +12,8 @@
   episodes.
 
 An episode function maps the episode config (a plain dict, as Hydra gives it) to an
-``EpisodeRecord`` (:func:`smdjax.pipeline.run_episode` behind :func:`smdjax.runner.episode_config`
-by default).
+``EpisodeRecord`` (:func:`smdjax.pipeline.run_episode` behind
+:func:`smdjax.runner.validated_episode_config` by default).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import traceback
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from ..io import ResultFileError, read_json, write_json_atomic
 from .methods import Method, switch_report_problem
 
 #: Exception classes whose module of the paper's error breakdown is known (by class name, so the
@@ -95,11 +96,11 @@ def _failure_module(err: BaseException) -> str:
 
 
 def default_episode(config: dict):
-    """The main job's episode: ``run_episode(episode_config(config))``."""
+    """The main job's episode: ``run_episode(validated_episode_config(config))``."""
     from ..pipeline import run_episode
-    from ..runner import episode_config
+    from ..runner import validated_episode_config
 
-    return run_episode(episode_config(config))
+    return run_episode(validated_episode_config(config))
 
 
 def rollout_arrays(record) -> dict | None:
@@ -174,10 +175,13 @@ class EpisodeStore:
         if not path.is_file():
             return None
         try:
-            stored = json.loads(path.read_text())
+            stored = read_json(path)
             stored["summary"]["success"]  # noqa: B018 -- a file without a summary is unreadable too
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            self.say(f"unreadable episode file {path} ({type(err).__name__}: {err}); running it again")
+        except ResultFileError as err:
+            self.say(f"unreadable episode file {err}; running it again")
+            return None
+        except (KeyError, TypeError) as err:
+            self.say(f"unreadable episode file {path}: no summary ({type(err).__name__}: {err}); running it again")
             return None
         if stored.get("fingerprint") != spec.fingerprint:
             if self.rerun_stale:
@@ -209,15 +213,8 @@ class EpisodeStore:
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "summary": summary,
         }
-        path = self.path(spec)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "w") as f:
-            f.write(json.dumps(record, indent=1, default=str))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        return record
+        write_json_atomic(self.path(spec), record, indent=1)
+        return read_json(self.path(spec))  # as a rerun will load it (JSON types)
 
 
 def _start_ray(workers: int, address: str | None):

@@ -175,16 +175,17 @@ def select(methods: Mapping[str, Method], names) -> dict[str, Method]:
 
 def preflight(methods: Mapping[str, Method], base_config: Mapping, mapper: Callable | None = None) -> None:
     """Before any simulation: every switch a method turns away from its default must change what
-    the episode mapping (``smdjax.runner.episode_config`` unless ``mapper``) builds from
+    the episode mapping (``smdjax.runner.validated_episode_config`` unless ``mapper``) builds from
     ``base_config``, compared with the switch at its default.
 
     Raises:
       MethodError: naming each method and switch the mapping rejects or ignores.
     """
     if mapper is None:
-        from ..runner import episode_config as mapper
+        from ..runner import validated_episode_config as mapper
     problems = []
     for method in methods.values():
+        unwired = False
         for key, value in method.switches.items():
             default = SWITCHES[key].default
             if value == default:
@@ -192,14 +193,21 @@ def preflight(methods: Mapping[str, Method], base_config: Mapping, mapper: Calla
             try:  # each switch alone, so that one unwired switch does not hide the state of another
                 turned = mapper(set_key(base_config, key, value))
                 untouched = mapper(set_key(base_config, key, default))
-            except (ValueError, TypeError, KeyError) as err:
+            except (ValueError, TypeError, KeyError) as err:  # ConfigError is a ValueError
                 problems.append(f"{method.name}: {key}={value!r} is rejected by the episode config ({err})")
+                unwired = True
                 continue
             if turned == untouched:
                 problems.append(f"{method.name}: {key}={value!r} is ignored by the episode config")
+                unwired = True
+        if not unwired:  # the method's whole config, validated as an episode validates it
+            try:
+                mapper(merge(base_config, method.overrides))
+            except (ValueError, TypeError, KeyError) as err:
+                problems.append(f"{method.name}: its episode config is invalid ({err})")
     if problems:
         raise MethodError(
-            "these methods need episode switches that the pipeline does not wire yet:\n  "
+            "these methods cannot run (a switch the pipeline does not wire yet, or a bad option):\n  "
             + "\n  ".join(problems)
             + "\nrun the others with eval.methods=[...] (see smdjax.evaluation.methods.SWITCHES)"
         )
