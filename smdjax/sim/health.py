@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import SceneSpec, SimulationError
+from .base import BatchLayout, SceneSpec, SimulationError
 
 
 def check_health(trajectory: np.ndarray, scene: SceneSpec) -> None:
@@ -34,3 +34,14 @@ def check_health(trajectory: np.ndarray, scene: SceneSpec) -> None:
                 f"runaway particle velocity {speed:.1f} m/s > {scene.max_speed} m/s: the simulation is "
                 "unstable (increase sim.substeps, lower contact stiffness, or raise particle mass)"
             )
+
+
+def check_batched_health(trajectory: np.ndarray, layout: BatchLayout) -> None:
+    """:func:`check_health` of every world of a padded trajectory ``(B, F + 1, P, 3)`` against its own
+    scene's limits, on its real particles only; the error names the world."""
+    trajectory = np.asarray(trajectory)
+    for b, scene in enumerate(layout.scenes):
+        try:
+            check_health(layout.unpad_particles(trajectory, b)[None], scene)
+        except SimulationError as err:
+            raise SimulationError(f"world {b}: {err}") from None
