@@ -36,12 +36,13 @@ import numpy as np
 from . import geometry, geometry_np, perception, sparse, tracking
 from .boundary import agent_side
 from .interface import Command, DemoRecord, Percept, driving_fingers, pinch
-from .optim import KeypointProblem, OptimConfig, make_stage_step, optimize_stage, stage_loss
+from .optim import KeypointProblem, OptimConfig, get_optimizer, stage_loss
 from .sim.base import SimState, SimulationError
 from .sim.health import check_health
 from .tasks import get_task
 
 TRANSFER_METHODS = ("dense", "template")
+SPARSE_SELECTIONS = ("c_sparse", "generic", "dense_all")
 #: Rigid-keypoint transfer: each keypoint's normalised coordinates in the demonstration tool's
 #: observed bounding box, placed in the new tool's, snapped to the new tool's nearest observed point.
 RIGID_TRANSFER = "normalised observed bounding box, snapped to the observed cloud"
@@ -72,7 +73,10 @@ class AgentConfig:
         template order) or ``"template"`` (the agent's template order only).
       tracker: the belief's registration options; optim: the waypoint optimiser's.
       planner: ``"offline"`` or ``"vlm"``; dense_checkpoint: C_dense checkpoint folder (None: committed).
-      record_every: the demonstration is corrected every this many frames.
+      sparse_selection: which keypoint pairs constrain the interaction stages: ``"c_sparse"`` (the
+        paper's mutual nearest neighbours closer than tau), ``"generic"`` (pairs by generic-feature
+        similarity, the ablation without C_sparse) or ``"dense_all"`` (every rigid keypoint with its
+        nearest deformable one closer than tau, the fully dense baseline); see :mod:`smdjax.evaluation.baselines`.
     """
 
     task: str = "racket"
@@ -90,6 +94,7 @@ class AgentConfig:
     planner: str = "offline"
     dense_checkpoint: str | None = None
     observation_seed: int = 0
+    sparse_selection: str = "c_sparse"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -234,6 +239,8 @@ class Agent:
     def __init__(self, config: AgentConfig, backend):
         if config.transfer not in TRANSFER_METHODS:
             raise ValueError(f"demo.transfer must be one of {TRANSFER_METHODS}, got {config.transfer!r}")
+        if config.sparse_selection not in SPARSE_SELECTIONS:
+            raise ValueError(f"sparse.selection must be one of {SPARSE_SELECTIONS}, got {config.sparse_selection!r}")
         self.config = config
         self.task = get_task(config.task)
         self.backend = backend
@@ -271,6 +278,7 @@ class Agent:
         self.demo_tool_poses = np.asarray(record.tool_poses, np.float32)
         self.demo_percepts = tuple(record.percepts)
         tool_cloud = perception.body_cloud(record.percepts)
+        self.lesson_tool_cloud = tool_cloud
         model = self.task.agent_model(cfg.task_config, first, tool_cloud, record.tool_poses[0])
         belief = Belief(model, self.backend, self._observer(model, "off"))
         skeleton = sparse.check_deformable_keypoints(model.deformable_skeleton)
@@ -285,7 +293,7 @@ class Agent:
         kr_idx = sparse.rigid_keypoints(tool_cloud, cfg.num_rigid_keypoints)
         rigid_keypoints = tool_cloud[kr_idx]
         kr_world = geometry_np.transform_points(record.tool_poses[-1], rigid_keypoints)
-        corr = sparse.sparse_correspondences(kr_world, final_q[skeleton], rigid_keypoints, cfg.tau, cfg.num_pairs)
+        corr = self._pairs(kr_world, final_q[skeleton], rigid_keypoints, record)
         visible = tracking.visible_particles(
             self.cameras, start_q[: model.scene.cloth.num_particles], model.scene.cloth.faces
         )
@@ -303,6 +311,21 @@ class Agent:
             tracking=diagnostics,
         )
         return self.lesson
+
+    def _pairs(self, kr_world, kd_world, rigid_keypoints, record: DemoRecord) -> sparse.SparseCorrespondences:
+        """The keypoint pairs of the demonstration's final state (``AgentConfig.sparse_selection``)."""
+        cfg = self.config
+        if cfg.sparse_selection == "c_sparse":
+            return sparse.sparse_correspondences(kr_world, kd_world, rigid_keypoints, cfg.tau, cfg.num_pairs)
+        from .evaluation import baselines
+
+        if cfg.sparse_selection == "dense_all":
+            return baselines.dense_all_correspondences(kr_world, kd_world, rigid_keypoints, cfg.tau)
+        last = record.percepts[-1]
+        tool_cloud = geometry_np.transform_points(record.tool_poses[-1], self.lesson_tool_cloud)
+        return baselines.generic_sparse_correspondences(
+            kr_world, kd_world, rigid_keypoints, tool_cloud, last.clouds["deformable"], cfg.num_pairs
+        )
 
     # ------------------------------------------------------------------ 2. the execution scene
     @agent_method
@@ -490,10 +513,10 @@ class Agent:
         else:
             reference = warm
             stage_opt = dataclasses.replace(opt, steps=opt.replan_steps, learning_rate=2 * opt.final_learning_rate)
-        result = optimize_stage(
-            rollout, state, pose, reference, targets, problem, stage_opt, step_fn=make_stage_step(rollout, stage_opt)
-        )
-        record["iterations"] = stage_opt.steps
+        optimizer = get_optimizer(stage_opt.method)
+        step = optimizer.make_step(rollout, stage_opt)
+        result = optimizer(rollout, state, pose, reference, targets, problem, stage_opt, step_fn=step)
+        record["iterations"] = len(result.terms_history)
         chunk = min(cfg.chunk_frames, remaining)
         return self.hold_command(np.asarray(result.poses[: chunk + 1], np.float32)), result, record
 

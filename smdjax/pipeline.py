@@ -28,7 +28,7 @@ import numpy as np
 from . import observe, tracking, validation
 from .agent import Agent, AgentConfig, Lesson
 from .errors import EpisodeError, failure_module_of
-from .optim import OptimConfig
+from .optim import OptimConfig, work_summary
 from .planning import AuxiliaryStage, InteractionStage, PlanningError
 from .scoring import ERROR_MODULES, failure_module, score_episode
 from .sim import get_backend
@@ -65,6 +65,7 @@ class EpisodeConfig:
     observation_seed: int = 0
     transfer: str = "dense"  # "dense" | "template"; unused when seed == demo_seed (the same object)
     dense_checkpoint: str | None = None
+    sparse_selection: str = "c_sparse"  # "c_sparse" | "generic" | "dense_all" (see smdjax.agent.AgentConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
 
 
@@ -102,6 +103,7 @@ class Episode:
     plan: object = None
     num_rigid: int = 0
     hand_poses: list = dataclasses.field(default_factory=list)  # robot B's commanded poses, per command
+    results: list = dataclasses.field(default_factory=list)  # the optimiser's results, per run
 
 
 def camera_config(config: EpisodeConfig) -> tuple:
@@ -204,6 +206,7 @@ def execute_interaction(ep: Episode, stage: InteractionStage) -> None:
         s["skipped_gradient_steps"] = s.get("skipped_gradient_steps", 0) + result.skipped_steps
         s["optimizer_terms"] = result.terms
         ep.loss_history.append(result.loss_history)
+        ep.results.append(result)
         _execute(ep, command)
         remaining -= command.num_frames
         warm = np.asarray(result.waypoints, np.float32)
@@ -246,6 +249,12 @@ def score(ep: Episode, wall_start: float) -> EpisodeRecord:
     s["gradient_health"] = _gradient_health(s)
     s["final_c_pos_m"], s["final_c_ori_deg"] = _final_costs(ep)
     s["replans"] = len(ep.loss_history)
+    s.update(work_summary(ep.results))
+    s["switches"] = {
+        "optim.method": ep.config.optim.method,
+        "sparse.selection": ep.config.sparse_selection,
+        "observation.tracker.keypoints": ep.config.tracker.keypoints,
+    }
     s["observer_time_s"] = report["observer_time_s"]
     s["wall_time_s"] = time.perf_counter() - wall_start
     _arm_report(ep)

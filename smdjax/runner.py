@@ -77,6 +77,7 @@ def episode_config(cfg) -> EpisodeConfig:
         num_rigid_keypoints=sparse.get("num_rigid_keypoints", 40),
         tau=sparse.get("tau", 0.05),
         num_pairs=sparse.get("num_pairs", 4),
+        sparse_selection=sparse.get("selection", "c_sparse"),
         horizon_frames=loop.get("horizon_frames", 30),
         chunk_frames=loop.get("chunk_frames", 15),
         lift_frames=loop.get("lift_frames", 10),
@@ -84,8 +85,7 @@ def episode_config(cfg) -> EpisodeConfig:
         cameras=dict(obs.get("cameras") or {}),
         tracker=TrackerConfig(**tracker),
     )
-    if "dense_checkpoint" in {f.name for f in dataclasses.fields(EpisodeConfig)}:
-        fields["dense_checkpoint"] = dense_checkpoint_option(c)
+    fields["dense_checkpoint"] = dense_checkpoint_option(c)
     try:
         fields["optim"] = OptimConfig(**optim)
     except ValueError as err:  # OptimConfig checks the pose options itself

@@ -84,6 +84,9 @@ class TrackerConfig:
         ``estimate`` returns a ``dense_pending`` future and :meth:`Observer.finish` waits for it);
         ``"off"``.
       w_dense: anchor weight of a dense match (times its confidence) in ``"anchor"`` mode.
+      keypoints: the keypoint tracker of ``dense`` modes: ``"dense"`` (C_dense,
+        :class:`smdjax.dense.KeypointTracker`) or ``"generic"`` (frame-to-frame FPFH matching,
+        :class:`smdjax.features.GenericKeypointTracker`, the ablation without C_dense).
     """
 
     iterations: int = 80
@@ -100,6 +103,7 @@ class TrackerConfig:
     min_points: int = 20
     dense: str = "anchor"
     w_dense: float = 1.0
+    keypoints: str = "dense"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -325,7 +329,7 @@ def correct(
     if visible_faces.shape != (model.faces.shape[0],):
         raise ValueError(f"visible_faces must have shape ({model.faces.shape[0]},), got {visible_faces.shape}")
     # the compiled registration depends on the energy's options only: one program for every caller
-    config = dataclasses.replace(config, dense="off", w_dense=0.0)
+    config = dataclasses.replace(config, dense="off", w_dense=0.0, keypoints="dense")
     prior_positions = np.asarray(prior_positions, np.float32)
     num_particles = prior_positions.shape[0]
     prior, visible, model_arrays = _padded_model(prior_positions, model, visible_faces)
@@ -455,6 +459,8 @@ class Observer:
     def __post_init__(self):
         if self.config.dense not in ("off", "report", "anchor"):
             raise ValueError(f"tracker.dense must be 'off', 'report' or 'anchor', got {self.config.dense!r}")
+        if self.config.keypoints not in ("dense", "generic"):
+            raise ValueError(f"tracker.keypoints must be 'dense' or 'generic', got {self.config.keypoints!r}")
         self.model = ClothModel.from_cloth(self.scene.cloth)
         self.rng = np.random.default_rng(self.seed)
         self.dense_tracker = None
@@ -513,6 +519,12 @@ class Observer:
             self._make_dense_tracker(*reference)
 
     def _make_dense_tracker(self, points: np.ndarray, keypoints: np.ndarray, prefix: str = "") -> None:
+        if self.config.keypoints == "generic":
+            from .features import GenericKeypointTracker
+
+            with self.timed(prefix + "dense_embed"):
+                self.dense_tracker = GenericKeypointTracker(points, keypoints)
+            return
         from .dense import KeypointTracker, load_model
 
         with self.timed(prefix + "dense_load"):

@@ -169,6 +169,7 @@ def _episode_rules() -> tuple[Rule, ...]:
         Rule("sparse.num_rigid_keypoints", "num_rigid_keypoints", integer(r_lo, r_hi)),
         Rule("sparse.tau", "tau", positive()),
         Rule("sparse.num_pairs", "num_pairs", integer(s_lo, s_hi)),
+        Rule("sparse.selection", "sparse_selection", choice("c_sparse", "generic", "dense_all")),
         Rule("closed_loop.horizon_frames", "horizon_frames", integer(1)),
         Rule("closed_loop.chunk_frames", "chunk_frames", integer(1)),
         Rule("closed_loop.lift_frames", "lift_frames", integer(1)),
@@ -193,6 +194,15 @@ def _episode_rules() -> tuple[Rule, ...]:
         Rule("optim.reachability", "optim.reachability", boolean()),
         Rule("optim.initial_guess", "optim.initial_guess", choice("stay", "kabsch")),
         Rule("optim.arm_base_pose", "optim.arm_base_pose", optional(number_list(7))),
+        Rule("optim.method", "optim.method", choice("gradient", "cem", "rekep")),
+        Rule("optim.cem_elite_fraction", "optim.cem_elite_fraction", number(0.0, 0.5, lo_open=True)),
+        Rule("optim.cem_momentum", "optim.cem_momentum", number(0.0, 1.0, hi_open=True)),
+        Rule("optim.cem_std_position", "optim.cem_std_position", positive()),
+        Rule("optim.cem_std_rotation", "optim.cem_std_rotation", positive()),
+        Rule("optim.cem_min_std", "optim.cem_min_std", positive()),
+        Rule("optim.rekep_maxfun", "optim.rekep_maxfun", integer(1)),
+        Rule("optim.rekep_maxiter", "optim.rekep_maxiter", integer(1)),
+        Rule("optim.rekep_position_margin", "optim.rekep_position_margin", number(0.0)),
         Rule("observation.tracker.iterations", "tracker.iterations", integer(1)),
         Rule("observation.tracker.learning_rate", "tracker.learning_rate", positive()),
         Rule("observation.tracker.max_points", "tracker.max_points", integer(1)),
@@ -200,6 +210,7 @@ def _episode_rules() -> tuple[Rule, ...]:
         Rule("observation.tracker.outlier_distance", "tracker.outlier_distance", positive()),
         Rule("observation.tracker.innovation_gate", "tracker.innovation_gate", number(0.0)),
         Rule("observation.tracker.dense", "tracker.dense", choice("off", "report", "anchor")),
+        Rule("observation.tracker.keypoints", "tracker.keypoints", choice("dense", "generic")),
         *(
             Rule(f"observation.tracker.{w}", f"tracker.{w}", number(0.0))
             for w in ("w_data", "w_model", "w_edge", "w_prior", "w_anchor", "w_dense", "tangential_weight")

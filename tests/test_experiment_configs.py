@@ -15,7 +15,7 @@ from hydra import compose, initialize_config_dir
 from smdjax.tasks import registered_tasks
 
 CONF = Path(__file__).resolve().parents[1] / "experiments" / "conf"
-ENTRY_CONFIGS = ["config", "count_demos", "transfer_sweep", "eval_transfer"]
+ENTRY_CONFIGS = ["config", "count_demos", "transfer_sweep", "eval_transfer", "evaluate"]
 
 
 @pytest.mark.parametrize("config_name", ENTRY_CONFIGS)

@@ -27,6 +27,7 @@ sparse:
   num_rigid_keypoints: 40
   tau: 0.05
   num_pairs: 4
+  selection: c_sparse   # c_sparse (the paper's) | generic (FPFH similarity, an ablation) | dense_all (every pair under tau)
 closed_loop:
   horizon_frames: 30
   chunk_frames: 15
