@@ -85,6 +85,11 @@ def _base_config():
 
 
 def test_preflight_names_switches_the_episode_config_ignores_or_rejects():
+    import dataclasses
+
+    from smdjax.errors import ConfigError
+    from smdjax.runner import validated_episode_config
+
     base = _base_config()
     methods = parse_methods(
         {
@@ -93,9 +98,17 @@ def test_preflight_names_switches_the_episode_config_ignores_or_rejects():
             "no_dense": {"overrides": {"observation": {"tracker": {"keypoints": "generic"}}}},
         }
     )
-    preflight({k: methods[k] for k in ("ours", "no_pos", "sampling")}, base)  # mapped today
+    preflight(methods, base)  # every switch is wired into the episode config
+
+    def broken(cfg):
+        """An episode mapping that drops sparse.selection and rejects the tracker's keypoints."""
+        tracker = (cfg.get("observation") or {}).get("tracker") or {}
+        if tracker.get("keypoints") == "generic":
+            raise ConfigError("observation.tracker.keypoints", "generic", "'dense'")
+        return dataclasses.replace(validated_episode_config(cfg), sparse_selection="c_sparse")
+
     with pytest.raises(MethodError) as err:
-        preflight(methods, base)
+        preflight(methods, base, mapper=broken)
     text = str(err.value)
     assert "no_sparse: sparse.selection='generic' is ignored" in text
     assert "no_dense: observation.tracker.keypoints='generic' is rejected" in text
