@@ -2,6 +2,7 @@
 
     python experiments/transfer_sweep.py task=racket instances=10
     python experiments/transfer_sweep.py task=hanger instances=10 first_seed=1 demo.seed=0
+    python experiments/transfer_sweep.py task=racket instances=10 batch=5   # 5 instances per batched episode
 
 Each instance runs the main job's episode (``experiments/conf/config.yaml``; the same overrides
 apply) with ``seed=<instance>`` and ``demo.seed`` fixed. Writes
@@ -41,7 +42,7 @@ def main(cfg: DictConfig) -> None:
         bar.set_postfix_str(f"seed {row['seed']}: {state}{' (stored)' if resumed else ''}; {ok} ok")
 
     t0 = time.perf_counter()
-    result = transfer_sweep(config, seeds, out, progress)
+    result = transfer_sweep(config, seeds, out, progress, batch=int(cfg.batch))
     bar.close()
     print(
         f"{config.task}: {result['successes']}/{result['ran']} novel instances succeed "

@@ -47,6 +47,9 @@ SPARSE_SELECTIONS = ("c_sparse", "generic", "dense_all")
 #: observed bounding box, placed in the new tool's, snapped to the new tool's nearest observed point.
 RIGID_TRANSFER = "normalised observed bounding box, snapped to the observed cloud"
 
+#: What :meth:`Agent.learn` keeps for the episode (see :meth:`Agent.adopt`).
+LEARNED = ("cameras", "demo_tool_poses", "demo_percepts", "lesson_tool_cloud", "lesson")
+
 
 def agent_method(fn):
     """Run ``fn`` on the agent side of the boundary."""
@@ -127,6 +130,44 @@ class Lesson:
     tracking: list
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class StageRequest:
+    """One re-plan of an interaction stage as the optimiser gets it (:meth:`Agent.stage_request`).
+
+    Attributes:
+      scene: the belief's scene (robot A holding what it holds); remaining: frames to plan.
+      state: ``(R, P, 3)`` the belief's state, once per restart (``R = config.restarts``).
+      pose: ``(7,)`` the tool's pose now; reference: ``(K, 7)`` the waypoints the offsets start from.
+      targets: ``(R, F + 1, H, 4)`` robot A's grasp targets; problem: the stage's keypoint costs.
+      config: the optimiser's options of this re-plan; first: the stage's first plan (not warm).
+    """
+
+    scene: object
+    state: SimState
+    pose: np.ndarray
+    reference: np.ndarray
+    targets: np.ndarray
+    problem: KeypointProblem
+    config: OptimConfig
+    remaining: int
+    first: bool
+
+    def arguments(self) -> tuple:
+        """The optimiser's positional arguments after the rollout (:func:`smdjax.optim.optimize_stage`)."""
+        return self.state, self.pose, self.reference, self.targets, self.problem, self.config
+
+
+def no_motion_cost(rollout, request: StageRequest) -> float:
+    """The keypoint cost ``w_pos c_pos + w_ori c_ori`` of not moving at all over ``request``'s horizon."""
+    opt = request.config
+    stay = jnp.broadcast_to(jnp.asarray(request.pose), (opt.num_waypoints, 7))
+    zeros = jnp.zeros((opt.restarts, opt.num_waypoints, 6))
+    targets = jnp.asarray(request.targets, jnp.float32)
+    pose = jnp.asarray(request.pose)
+    _, terms = stage_loss(zeros, stay, pose, request.state, targets, request.problem, rollout, opt)
+    return float(opt.w_pos * terms["c_pos"][0] + opt.w_ori * terms["c_ori"][0])
+
+
 class Belief:
     """The agent's simulator of the scene: its model, one particle state, what its fingers hold.
 
@@ -200,10 +241,18 @@ class Belief:
     def predict(self, command: Command) -> tuple[SimState, bool]:
         """The state after ``command`` by the model's own simulator, and whether it stayed healthy (a
         prediction that blew up is replaced by the current state: the correction then starts there)."""
-        scene = self.scene(self.held)
+        scene, poses, targets = self.prediction_inputs(command)
         rollout = self.backend.make_rollout(scene, 1, command.num_frames)
-        poses, targets = jnp.asarray(command.tool_poses[None]), jnp.asarray(self.targets(command)[None])
-        state, trajectory = rollout(self.state, poses, targets)
+        state, trajectory = rollout(self.state, jnp.asarray(poses[None]), jnp.asarray(targets[None]))
+        return self.checked(scene, state, trajectory)
+
+    def prediction_inputs(self, command: Command) -> tuple:
+        """What :meth:`predict` simulates: ``(scene, tool poses (F + 1, 7), grasp targets (F + 1, H, 4))``."""
+        return self.scene(self.held), np.asarray(command.tool_poses), self.targets(command)
+
+    def checked(self, scene, state: SimState, trajectory) -> tuple[SimState, bool]:
+        """``state`` after the prediction's ``trajectory (1, F + 1, P, 3)`` of ``scene``, or the current
+        state with zero velocity if it blew up; and whether it stayed healthy."""
         try:
             check_health(np.asarray(trajectory), scene)
         except SimulationError:
@@ -311,6 +360,15 @@ class Agent:
             tracking=diagnostics,
         )
         return self.lesson
+
+    def adopt(self, teacher: Agent) -> None:
+        """Start from ``teacher``'s lesson: what :meth:`learn` keeps (:data:`LEARNED`), so episodes that
+        share one demonstration observe and learn it once."""
+        unknown = set(vars(teacher)) - set(vars(self)) - set(LEARNED) - {"dense_model"}
+        if unknown:
+            raise RuntimeError(f"Agent.learn kept {sorted(unknown)}, which Agent.adopt does not copy (LEARNED)")
+        for name in LEARNED:
+            setattr(self, name, getattr(teacher, name))
 
     def _pairs(self, kr_world, kd_world, rigid_keypoints, record: DemoRecord) -> sparse.SparseCorrespondences:
         """The keypoint pairs of the demonstration's final state (``AgentConfig.sparse_selection``)."""
@@ -487,37 +545,42 @@ class Agent:
     def optimise(self, stage, num_rigid: int, remaining: int, warm) -> tuple[Command, object, dict]:
         """One re-plan of an interaction stage: waypoints over ``remaining`` frames by gradient through
         the belief's rollouts; returns the command of the next chunk, the optimiser's result and a record."""
-        cfg, opt = self.config, self.config.optim
+        request = self.stage_request(stage, num_rigid, remaining, warm)
+        rollout = self.backend.make_rollout(request.scene, request.config.restarts, remaining)
+        record = {}
+        if request.first:  # reference point for the report: the loss of not moving at all
+            record["keypoint_cost_no_motion"] = no_motion_cost(rollout, request)
+        optimizer = get_optimizer(request.config.method)
+        step = optimizer.make_step(rollout, request.config)
+        result = optimizer(rollout, *request.arguments(), step_fn=step)
+        return self.stage_command(request, result, record)
+
+    @agent_method
+    def stage_request(self, stage, num_rigid: int, remaining: int, warm) -> StageRequest:
+        """What the optimiser of one re-plan gets (see :meth:`optimise`); ``warm``: the previous
+        re-plan's waypoints ``(K, 7)``, ``None`` for the stage's first plan."""
+        opt = self.config.optim
         problem = self.interaction_problem(stage, num_rigid)
-        scene = self.belief.scene(self.belief.held)
-        rollout = self.backend.make_rollout(scene, opt.restarts, remaining)
         state = SimState(
             jnp.repeat(self.belief.state.particle_q, opt.restarts, 0),
             jnp.repeat(self.belief.state.particle_qd, opt.restarts, 0),
         )
         hold = self.hold_command(np.broadcast_to(self.tool_pose, (remaining + 1, 7)))
         targets = np.broadcast_to(self.belief.targets(hold), (opt.restarts,) + self.belief.targets(hold).shape)
-        record = {}
         pose = np.asarray(self.tool_pose, np.float32)
         if warm is None:
-            reference = self._initial_waypoints(problem, pose)
-            # reference point for the report: the loss of not moving at all
-            stay = jnp.broadcast_to(jnp.asarray(pose), (opt.num_waypoints, 7))
-            zeros = jnp.zeros((opt.restarts, opt.num_waypoints, 6))
-            targets_j = jnp.asarray(targets, jnp.float32)
-            _, stay_terms = stage_loss(zeros, stay, jnp.asarray(pose), state, targets_j, problem, rollout, opt)
-            record["keypoint_cost_no_motion"] = float(
-                opt.w_pos * stay_terms["c_pos"][0] + opt.w_ori * stay_terms["c_ori"][0]
-            )
-            stage_opt = opt
+            reference, stage_opt = self._initial_waypoints(problem, pose), opt
         else:
             reference = warm
             stage_opt = dataclasses.replace(opt, steps=opt.replan_steps, learning_rate=2 * opt.final_learning_rate)
-        optimizer = get_optimizer(stage_opt.method)
-        step = optimizer.make_step(rollout, stage_opt)
-        result = optimizer(rollout, state, pose, reference, targets, problem, stage_opt, step_fn=step)
+        scene = self.belief.scene(self.belief.held)
+        return StageRequest(scene, state, pose, reference, targets, problem, stage_opt, remaining, warm is None)
+
+    @agent_method
+    def stage_command(self, request: StageRequest, result, record: dict) -> tuple[Command, object, dict]:
+        """The command of the next chunk of ``request``'s optimised ``result``; the result; the record."""
         record["iterations"] = len(result.terms_history)
-        chunk = min(cfg.chunk_frames, remaining)
+        chunk = min(self.config.chunk_frames, request.remaining)
         return self.hold_command(np.asarray(result.poses[: chunk + 1], np.float32)), result, record
 
     def interaction_problem(self, stage, num_rigid: int) -> KeypointProblem:
@@ -558,6 +621,11 @@ class Agent:
         """After ``command`` was executed: predict with the model, correct against ``percept``."""
         with self.belief.observer.timed("belief_rollout"):
             predicted, healthy = self.belief.predict(command)
+        self.absorb(command, percept, predicted, healthy)
+
+    @agent_method
+    def absorb(self, command: Command, percept: Percept, predicted: SimState, healthy: bool) -> None:
+        """:meth:`update` after the belief's prediction (``predicted``, ``healthy``: :meth:`Belief.predict`)."""
         info = self.belief.correct(predicted, percept, command)
         self.tracking.append({**info, "prediction_healthy": healthy})
         self.tool_pose = np.asarray(percept.tool_pose, np.float32)

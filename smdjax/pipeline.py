@@ -124,13 +124,14 @@ def agent_config(config: EpisodeConfig) -> AgentConfig:
 
 
 # ---------------------------------------------------------------------- phases
-def prepare(config: EpisodeConfig) -> Episode:
-    """The two worlds and the agent."""
+def prepare(config: EpisodeConfig, demo_world: World | None = None) -> Episode:
+    """The two worlds and the agent (``demo_world``: the demonstration's world, if already built)."""
     backend = get_backend(config.backend)
     cameras = camera_config(config)
-    demo_world = make_world(
-        config.task, config.task_config, config.demo_seed, backend, cameras, config.observation_seed
-    )
+    if demo_world is None:
+        demo_world = make_world(
+            config.task, config.task_config, config.demo_seed, backend, cameras, config.observation_seed
+        )
     world = (
         demo_world
         if config.seed == config.demo_seed
@@ -153,6 +154,11 @@ def demonstrate_and_learn(ep: Episode) -> None:
         lesson = ep.agent.learn(record)
     except DegenerateKeypointsError as err:
         raise EpisodeError("sparse", str(err)) from err
+    note_lesson(ep, lesson)
+
+
+def note_lesson(ep: Episode, lesson: Lesson) -> None:
+    """The lesson's record in the summary; the execution world starts."""
     ep.summary.update(num_pairs=lesson.correspondences.num_pairs, tau_m=lesson.correspondences.tau)
     if ep.world is ep.demo_world:  # the same instance: it starts again from its first frame
         ep.world.restart()
@@ -192,31 +198,41 @@ def execute_auxiliary(ep: Episode, stage: AuxiliaryStage) -> None:
 def execute_interaction(ep: Episode, stage: InteractionStage) -> None:
     """Closed-loop constraint optimisation: plan the remaining horizon, execute a chunk, re-track, re-plan."""
     remaining, warm = ep.config.horizon_frames, None
-    s = ep.summary
     while remaining > 0:
         command, result, record = ep.agent.optimise(stage, ep.num_rigid, remaining, warm)
-        if warm is None:
-            s.setdefault("keypoint_cost_no_motion", record["keypoint_cost_no_motion"])
-            opt = ep.config.optim
-            s.setdefault(
-                "keypoint_cost_initial_guess",
-                opt.w_pos * result.initial_terms["c_pos"] + opt.w_ori * result.initial_terms["c_ori"],
-            )
-        s["iterations"] = s.get("iterations", 0) + record["iterations"]
-        s["skipped_gradient_steps"] = s.get("skipped_gradient_steps", 0) + result.skipped_steps
-        s["optimizer_terms"] = result.terms
-        ep.loss_history.append(result.loss_history)
-        ep.results.append(result)
+        note_optimisation(ep, result, record, first=warm is None)
         _execute(ep, command)
         remaining -= command.num_frames
         warm = np.asarray(result.waypoints, np.float32)
 
 
+def note_optimisation(ep: Episode, result, record: dict, first: bool) -> None:
+    """One re-plan's record in the summary (``first``: the stage's first plan)."""
+    s = ep.summary
+    if first:
+        s.setdefault("keypoint_cost_no_motion", record["keypoint_cost_no_motion"])
+        opt = ep.config.optim
+        s.setdefault(
+            "keypoint_cost_initial_guess",
+            opt.w_pos * result.initial_terms["c_pos"] + opt.w_ori * result.initial_terms["c_ori"],
+        )
+    s["iterations"] = s.get("iterations", 0) + record["iterations"]
+    s["skipped_gradient_steps"] = s.get("skipped_gradient_steps", 0) + result.skipped_steps
+    s["optimizer_terms"] = result.terms
+    ep.loss_history.append(result.loss_history)
+    ep.results.append(result)
+
+
 def _execute(ep: Episode, command) -> None:
     """The world executes ``command``; the agent sees the result."""
     percept = ep.world.step(command)
-    ep.hand_poses.append(np.asarray(command.tool_poses[1:], np.float32))
+    note_command(ep, command)
     ep.agent.update(command, percept)
+
+
+def note_command(ep: Episode, command) -> None:
+    """Robot B's commanded poses, for the arm's reachability report."""
+    ep.hand_poses.append(np.asarray(command.tool_poses[1:], np.float32))
 
 
 #: The executor of each stage type.
@@ -333,16 +349,23 @@ def run_episode(config: EpisodeConfig, progress: Callable[[str, float], None] | 
         phase = "score"
         record = score(ep, t_start)
     except Exception as err:
-        summary = dict(ep.summary) if ep is not None else {"task": config.task, "seed": config.seed}
-        module = failure_module_of(err)
-        summary.update(
-            success=False, failure_module=module, failure=f"{type(err).__name__}: {err}", failed_phase=phase,
-            wall_time_s=time.perf_counter() - t_start,
-        )  # fmt: skip
-        wrapped = err if isinstance(err, EpisodeError) else EpisodeError(module, str(err))
-        wrapped.summary = summary
+        wrapped = episode_error(err, config, ep, phase, t_start)
         if wrapped is err:
             raise
         raise wrapped from err
     say("done", 1.0)
     return record
+
+
+def episode_error(err: Exception, config: EpisodeConfig, ep: Episode | None, phase: str, t_start: float):
+    """The :class:`EpisodeError` of an episode that raised ``err`` in ``phase``, with the summary so far
+    (``err`` itself if it is one)."""
+    summary = dict(ep.summary) if ep is not None else {"task": config.task, "seed": config.seed}
+    module = failure_module_of(err)
+    summary.update(
+        success=False, failure_module=module, failure=f"{type(err).__name__}: {err}", failed_phase=phase,
+        wall_time_s=time.perf_counter() - t_start,
+    )  # fmt: skip
+    wrapped = err if isinstance(err, EpisodeError) else EpisodeError(module, str(err))
+    wrapped.summary = summary
+    return wrapped

@@ -103,6 +103,23 @@ def draw_physics(scene: SceneSpec, seed: int, options: dict) -> tuple[SceneSpec,
     return dataclasses.replace(scene, cloth=cloth, friction=scene.friction * f("friction")), factors
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Motion:
+    """One command as the world simulates it: the scene holding the pinched particles, the tool's
+    true poses ``rigid (F + 1, 7)``, the pinched particles' targets ``(F + 1, H, 4)``, and the command."""
+
+    scene: SceneSpec
+    rigid: np.ndarray
+    targets: np.ndarray
+    poses: np.ndarray
+    points: np.ndarray
+    closed: np.ndarray
+
+    @property
+    def frames(self) -> int:
+        return int(self.rigid.shape[0]) - 1
+
+
 class World:
     """One task instance with its truth (see the module docstring).
 
@@ -189,6 +206,14 @@ class World:
     def step(self, command: Command) -> Percept:
         """Execute ``command`` (``F`` frames) and observe the result."""
         t = self._truth
+        motion = self._motion(command)
+        rollout = t.backend.make_rollout(motion.scene, 1, motion.frames)
+        state, traj = rollout(t.state, jnp.asarray(motion.rigid[None]), jnp.asarray(motion.targets[None], jnp.float32))
+        return self._advance(motion, state, np.asarray(traj))
+
+    def _motion(self, command: Command) -> _Motion:
+        """What the simulator runs for ``command``: fingers that close now pinch, the tool follows the hand."""
+        t = self._truth
         poses = np.asarray(command.tool_poses, np.float64)
         points = np.asarray(command.grasp_points, np.float32)
         closed = np.asarray(command.grasp_closed, np.float32)
@@ -206,18 +231,20 @@ class World:
         held = driving_fingers(t.pinched)
         scene = self._scene_holding(t.pinched[held])
         targets = np.concatenate([points[:, held] + t.pinch_offsets[held][None], closed[:, held, None]], axis=-1)
-        rollout = t.backend.make_rollout(scene, 1, frames)
-        state, traj = rollout(t.state, jnp.asarray(rigid[None]), jnp.asarray(targets[None], jnp.float32))
-        traj = np.asarray(traj)
-        check_health(traj, scene)
+        return _Motion(scene, rigid, targets, poses, points, closed)
+
+    def _advance(self, motion: _Motion, state: SimState, traj: np.ndarray) -> Percept:
+        """The world after ``motion``'s rollout (``state``, ``traj (1, F + 1, P, 3)`` [m]); its percept."""
+        t = self._truth
+        check_health(traj, motion.scene)
         t.state = state
         t.trajectory.extend(list(traj[0, 1:]))
-        t.rigid_poses.extend(list(rigid[1:]))
-        t.rigid_pose = rigid[-1]
+        t.rigid_poses.extend(list(motion.rigid[1:]))
+        t.rigid_pose = motion.rigid[-1]
         if t.tool_in_hand:
-            t.hand_pose = poses[-1].astype(np.float32)
-        t.fingers, t.closed = points[-1], closed[-1] > 0.5
-        self.frame += frames
+            t.hand_pose = motion.poses[-1].astype(np.float32)
+        t.fingers, t.closed = motion.points[-1], motion.closed[-1] > 0.5
+        self.frame += motion.frames
         return self.observe()
 
     def _scene_holding(self, particles: np.ndarray) -> SceneSpec:
@@ -281,3 +308,43 @@ def make_world(task_name: str, task_config: dict, seed: int, backend, cameras, o
     # the initial deformation settles under the instance's own physics
     instance = apply_initial_deformation(dataclasses.replace(instance, scene=scene), backend, task_config)
     return World(task, instance, backend, cameras, observation_seed, factors)
+
+
+class WorldBatch:
+    """Worlds that advance in lockstep: :meth:`step` runs one command per world, all of ``F`` frames,
+    as the worlds of ONE batched rollout (:meth:`smdjax.sim.newton.NewtonBackend.make_batched_rollout`;
+    world ``b`` of it simulates exactly what ``worlds[b].step`` would)."""
+
+    def __init__(self, worlds):
+        self.worlds = tuple(worlds)
+        if len({id(w) for w in self.worlds}) != len(self.worlds):
+            raise ValueError("a world can appear only once in a WorldBatch")
+
+    @world_only
+    def step(self, commands) -> list:
+        """Execute ``commands[b]`` in ``worlds[b]``; per world its :class:`Percept`, or the exception that
+        world raised (a blow-up ends that world's episode, not the others')."""
+        frames = {c.num_frames for c in commands}
+        if len(commands) != len(self.worlds) or len(frames) != 1:
+            raise ValueError(f"one command per world, all of the same length; got frames {sorted(frames)}")
+        motions = [w._motion(c) for w, c in zip(self.worlds, commands)]
+        truths = [w._truth for w in self.worlds]
+        rollout = truths[0].backend.make_batched_rollout([m.scene for m in motions], frames.pop())
+        layout = rollout.layout
+        state = SimState(
+            jnp.asarray(layout.pad_particles([np.asarray(t.state.particle_q[0]) for t in truths])),
+            jnp.asarray(layout.pad_particles([np.asarray(t.state.particle_qd[0]) for t in truths])),
+        )
+        poses = jnp.asarray(np.stack([m.rigid for m in motions]))
+        targets = jnp.asarray(layout.pad_grasp_targets([m.targets for m in motions]))
+        final, traj = rollout(state, poses, targets)
+        traj = np.asarray(traj)
+        out = []
+        for b, (world, motion) in enumerate(zip(self.worlds, motions)):
+            n = int(layout.particle_counts[b])
+            mine = SimState(final.particle_q[b : b + 1, :n], final.particle_qd[b : b + 1, :n])
+            try:
+                out.append(world._advance(motion, mine, traj[b : b + 1, :, :n]))
+            except Exception as err:  # this world's failure, reported to its episode
+                out.append(err)
+        return out

@@ -26,6 +26,7 @@ eval:
   methods: null      # e.g. [ours,sampling]; null: every method above
   tasks: null        # suite=single: null means [task]
   workers: 2         # Ray tasks on the local cores; 0: in-process, one after another
+  batch: 1           # > 1: each cell's episodes run this many at a time as one batched episode (smdjax.batched; newton)
   address: null      # a Ray cluster to join (e.g. ray://head:10001 or auto); smdjax must be installed on its nodes
   run: true          # false: only aggregate the episodes already stored
   rerun_stale: false # true: re-run stored episodes made with another config (default: refuse)

@@ -6,4 +6,5 @@ defaults:
   - _self_
 instances: 10
 first_seed: 1
+batch: 1          # > 1: instances run this many at a time as one batched episode (same outcomes, smdjax.batched)
 sweep_dir: null   # default: <output_dir>/transfer-<task>-demo<demo.seed>; reruns skip the instances already there

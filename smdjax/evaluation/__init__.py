@@ -7,7 +7,8 @@
    methods on one task; ``paper``: the baseline table on every task and the ablation table on
    racket and hanger);
 2. runs every (method, task, seed) not stored yet (:mod:`.harness`: one JSON per episode, written
-   atomically as it finishes; Ray fan-out; a lost worker loses only its episode);
+   atomically as it finishes; Ray fan-out; a lost worker loses only its episode; with ``eval.batch``
+   > 1, each cell's episodes run that many at a time as one batched episode, :mod:`smdjax.batched`);
 3. aggregates (:mod:`.report`): ``results.json`` (``methods -> name -> {episodes, successes, ci95,
    ..., tasks -> task -> cell}``), ``tables.md``, ``success_rates.png``, and one success and one
    failure GIF per cell; with ``suite=paper`` it rewrites the generated section of docs/results.md,
@@ -143,7 +144,11 @@ def _write_outputs(out: Path, results: dict, cfg: dict, methods: dict[str, Metho
 
 
 def evaluate_from_config(
-    cfg: dict, task_configs: dict[str, dict], episode_fn: Callable | None = None, progress: bool = True
+    cfg: dict,
+    task_configs: dict[str, dict],
+    episode_fn: Callable | None = None,
+    progress: bool = True,
+    batch_fn: Callable | None = None,
 ) -> dict:
     """Run (or resume) an evaluation and write its outputs; see the module docstring.
 
@@ -152,6 +157,8 @@ def evaluate_from_config(
       task_configs: ``task -> that task's evaluation config`` (the same config composed with
         ``task=<task>``, so each task has its own defaults); must cover the suite's tasks.
       episode_fn: episode function of :mod:`.harness` (default: the main job's episode).
+      batch_fn: with ``eval.batch > 1``, the batch function of :mod:`.harness` (default: the main
+        job's episodes as one batched episode, :func:`smdjax.batched.run_batched_episodes`).
 
     Returns:
       The aggregate (``results.json``).
@@ -179,7 +186,8 @@ def evaluate_from_config(
     if ev.get("run", True):
         gifs = report.GifKeeper(out) if ev.get("gifs", True) else None
         workers, address = int(ev.get("workers", 0)), ev.get("address")
-        records = run_episodes(specs, methods, store, workers, address, episode_fn, gifs, progress)
+        batch = {"batch": ev.get("batch", 1), "batch_fn": batch_fn}
+        records = run_episodes(specs, methods, store, workers, address, episode_fn, gifs, progress, **batch)
     else:
         records = [r for r in (store.load(s) for s in specs) if r is not None]
     results = aggregate(records, {n: m.label for n, m in methods.items()})

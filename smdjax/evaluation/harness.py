@@ -9,7 +9,9 @@
   (``ray.init()`` on ``workers`` local cores, or joining the cluster at ``address``). An exception
   inside an episode is a failure with its module and cause; a worker that dies or is killed loses
   only its episode, recorded as a failure (module ``other``) with Ray's reason. A tqdm bar counts
-  episodes.
+  episodes. With ``batch > 1`` (``eval.batch``) the episodes of one method on one task run ``batch``
+  at a time as one batched episode (:func:`smdjax.batched.run_batched_episodes`: one Ray task per
+  batch; a lost worker loses its batch's episodes).
 
 An episode function maps the episode config (a plain dict, as Hydra gives it) to an
 ``EpisodeRecord`` (:func:`smdjax.pipeline.run_episode` behind
@@ -103,6 +105,14 @@ def default_episode(config: dict):
     return run_episode(validated_episode_config(config))
 
 
+def default_batch(configs: list[dict]) -> list:
+    """The main job's episodes of ``configs`` as one batch: per config its record or its exception."""
+    from ..batched import run_batched_episodes
+    from ..runner import validated_episode_config
+
+    return run_batched_episodes([validated_episode_config(c) for c in configs])
+
+
 def rollout_arrays(record) -> dict | None:
     """What a rollout GIF needs from an episode record (numpy arrays), or ``None``."""
     import numpy as np
@@ -121,21 +131,45 @@ def execute(spec: EpisodeSpec, episode_fn: Callable | None = None) -> dict:
     """Run one episode; never raises for a failure inside it. Returns the episode's result:
     ``{"summary": ..., "rollout": arrays or None, "completed": the episode returned, "worker": {...}}``."""
     t0 = time.perf_counter()
-    rollout = None
-    completed = False
     try:
-        record = (episode_fn or default_episode)(spec.config)
-        summary = dict(record.summary)
-        rollout = rollout_arrays(record)
-        completed = True
+        outcome = (episode_fn or default_episode)(spec.config)
     except Exception as err:  # a crash is the episode's failure, with its module and cause
+        outcome = err
+    return _episode_result(spec, outcome, t0)
+
+
+def execute_batch(specs: list[EpisodeSpec], batch_fn: Callable | None = None) -> list[dict]:
+    """Run ``specs`` (one method on one task) as one batched episode; per spec :func:`execute`'s result.
+    ``batch_fn(configs) -> [record or exception]`` (default: :func:`default_batch`)."""
+    t0 = time.perf_counter()
+    try:
+        outcomes = list((batch_fn or default_batch)([s.config for s in specs]))
+        if len(outcomes) != len(specs):
+            raise RuntimeError(f"the batch returned {len(outcomes)} outcomes for {len(specs)} episodes")
+    except Exception as err:  # the batch could not run (e.g. a rejected config): each episode fails with it
+        outcomes = [err] * len(specs)
+    return [_episode_result(spec, outcome, t0) for spec, outcome in zip(specs, outcomes)]
+
+
+def _episode_result(spec: EpisodeSpec, outcome, t0: float) -> dict:
+    """An episode's result from its record, or from the exception it raised."""
+    rollout, completed = None, False
+    if not isinstance(outcome, BaseException):
+        try:
+            summary = dict(outcome.summary)
+            rollout = rollout_arrays(outcome)
+            completed = True
+        except Exception as err:  # a record without a summary is the episode's failure too
+            outcome = err
+    if isinstance(outcome, BaseException):
+        err = outcome
         # the pipeline attaches the summary so far to its EpisodeError (smdjax.errors)
         summary = dict(getattr(err, "summary", None) or {"task": spec.task, "seed": spec.seed})
         summary.update(
             success=False,
             failure_module=_failure_module(err),
             failure=f"{type(err).__name__}: {err}",
-            traceback=traceback.format_exc(limit=20),
+            traceback="".join(traceback.format_exception(err, limit=20)),
             wall_time_s=summary.get("wall_time_s", time.perf_counter() - t0),
         )
     worker = {"host": socket.gethostname(), "pid": os.getpid()}
@@ -243,17 +277,23 @@ def run_episodes(
     episode_fn: Callable | None = None,
     on_result: Callable[[dict, dict | None], None] | None = None,
     progress: bool = True,
+    batch: int = 1,
+    batch_fn: Callable | None = None,
 ) -> list[dict]:
     """Run every spec not in ``store``; returns all records (stored and new) in ``specs`` order.
 
     ``on_result(record, rollout_arrays)`` is called in this process as each new episode is stored.
     ``workers=0`` and no ``address``: in-process, one after another. Otherwise one Ray task per
-    episode (``num_cpus=1``, no retries).
+    episode (``num_cpus=1``, no retries). ``batch > 1``: the episodes of each (task, method) run up to
+    ``batch`` at a time as one batched episode (``batch_fn``, default :func:`default_batch`), one
+    Ray task per batch.
     """
     from tqdm import tqdm
 
     if workers < 0:
         raise ValueError(f"eval.workers must be >= 0, got {workers}")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"eval.batch must be an integer >= 1, got {batch!r}")
     records: dict[str, dict] = {}
     todo = []
     for spec in specs:
@@ -275,25 +315,46 @@ def run_episodes(
         bar.update(1)
         bar.set_postfix_str(f"{successes} ok; last {spec.id}: {'ok' if record['summary'].get('success') else 'FAIL'}")
 
-    if todo and workers == 0 and not address:
-        for spec in todo:
-            finish(spec, execute(spec, episode_fn))
-    elif todo:
+    units = batches(todo, batch) if batch > 1 else [[spec] for spec in todo]
+
+    def run_unit(unit: list[EpisodeSpec]) -> list[dict]:
+        return execute_batch(unit, batch_fn) if batch > 1 else [execute(unit[0], episode_fn)]
+
+    if units and workers == 0 and not address:
+        for unit in units:
+            for spec, result in zip(unit, run_unit(unit)):
+                finish(spec, result)
+    elif units:
         ray, started = _start_ray(workers, address)
         try:
-            remote = ray.remote(num_cpus=1, max_retries=0)(execute)
-            pending = {remote.remote(spec, episode_fn): spec for spec in todo}
+            if batch > 1:
+                remote = ray.remote(num_cpus=1, max_retries=0)(execute_batch)
+                pending = {remote.remote(unit, batch_fn): unit for unit in units}
+            else:
+                remote = ray.remote(num_cpus=1, max_retries=0)(execute)
+                pending = {remote.remote(unit[0], episode_fn): unit for unit in units}
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 for ref in ready:
-                    spec = pending.pop(ref)
+                    unit = pending.pop(ref)
                     try:
-                        result = ray.get(ref)
+                        results = ray.get(ref)
+                        results = results if batch > 1 else [results]
                     except Exception as err:  # worker died, killed, out of memory, or unpicklable
-                        result = lost_episode(spec, err)
-                    finish(spec, result)
+                        results = [lost_episode(spec, err) for spec in unit]
+                    for spec, result in zip(unit, results):
+                        finish(spec, result)
         finally:
             if started:
                 ray.shutdown()
     bar.close()
     return [records[spec.id] for spec in specs]
+
+
+def batches(specs: list[EpisodeSpec], size: int) -> list[list[EpisodeSpec]]:
+    """``specs`` in runs of at most ``size`` episodes of the same method on the same task (their
+    configs differ only in the seed), in the order of their first spec."""
+    cells: dict = {}
+    for spec in specs:
+        cells.setdefault((spec.task, spec.method), []).append(spec)
+    return [cell[i : i + size] for cell in cells.values() for i in range(0, len(cell), size)]

@@ -39,13 +39,19 @@ def optimize_stage_gradient(rollout, state, start_pose, reference, grasp_targets
     """:func:`optimize_stage` with its work counted: each of the ``steps`` updates differentiates one
     rollout call of ``B`` worlds (forward and backward: ``B`` gradient rollouts)."""
     result = optimize_stage(rollout, state, start_pose, reference, grasp_targets, problem, config, **kwargs)
-    world_rollouts = int(config.steps) * int(rollout.num_worlds)
+    return gradient_work(result, config, rollout.num_worlds, substeps_per_rollout(rollout))
+
+
+def gradient_work(result: OptimResult, config, num_worlds: int, substeps_per_world: int) -> OptimResult:
+    """``result`` with the gradient optimiser's work counted: ``steps`` updates, each differentiating
+    ``num_worlds`` world-rollouts of ``substeps_per_world`` substeps (forward and backward)."""
+    world_rollouts = int(config.steps) * int(num_worlds)
     return dataclasses.replace(
         result,
         rollouts=world_rollouts,
         forward_rollouts=0,
         gradient_rollouts=world_rollouts,
-        substeps=world_rollouts * substeps_per_rollout(rollout),
+        substeps=world_rollouts * int(substeps_per_world),
         objective_evaluations=0,
     )
 
@@ -101,6 +107,7 @@ __all__ = [
     "OptimizationError",
     "Optimizer",
     "get_optimizer",
+    "gradient_work",
     "interpolate_waypoints",
     "make_cem_step",
     "make_rekep_step",

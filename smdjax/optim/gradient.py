@@ -164,9 +164,32 @@ def stage_loss(
     config: OptimConfig,
 ) -> tuple[jax.Array, dict]:
     """Total loss (sum over worlds) and per-world terms for waypoint offsets ``deltas (B, K, 6)``."""
-    waypoints = geometry.pose_retract(reference, deltas)
-    poses = interpolate_waypoints(jnp.broadcast_to(start_pose, deltas.shape[:1] + (7,)), waypoints, rollout.num_frames)
+    waypoints, poses = stage_motion(deltas, reference, start_pose, rollout.num_frames)
     _, trajectory = rollout(state, poses, grasp_targets)
+    base = arm_base(config, rollout.scene) if config.reachability else None
+    per_world_loss, terms = trajectory_loss(deltas, waypoints, poses, trajectory, problem, config, base)
+    return jnp.sum(per_world_loss), terms
+
+
+def stage_motion(deltas: jax.Array, reference: jax.Array, start_pose: jax.Array, num_frames: int):
+    """The waypoints ``(B, K, 7)`` at offsets ``deltas (B, K, 6)`` from ``reference (K, 7)`` and the
+    rollout's per-frame rigid poses ``(B, F + 1, 7)`` from ``start_pose (7,)`` through them."""
+    waypoints = geometry.pose_retract(reference, deltas)
+    poses = interpolate_waypoints(jnp.broadcast_to(start_pose, deltas.shape[:1] + (7,)), waypoints, num_frames)
+    return waypoints, poses
+
+
+def trajectory_loss(
+    deltas: jax.Array,
+    waypoints: jax.Array,
+    poses: jax.Array,
+    trajectory: jax.Array,
+    problem: KeypointProblem,
+    config: OptimConfig,
+    base: jax.Array | None = None,
+) -> tuple[jax.Array, dict]:
+    """Per-world loss ``(B,)`` and terms of :func:`stage_loss` from the rollout of :func:`stage_motion`
+    (``trajectory (B, F + 1, P, 3)`` [m]); ``base (7,)``: robot B's arm base (with ``reachability``)."""
     final_pose = poses[:, -1]
     rigid_kp = geometry.transform_points(final_pose, jnp.asarray(problem.rigid_body_points))
     final_q = trajectory[:, -1] if config.through_simulation else jax.lax.stop_gradient(trajectory[:, -1])
@@ -183,20 +206,27 @@ def stage_loss(
     per_world_loss = cost + config.w_smooth * smooth + config.w_table * table
     terms = dict(terms, smooth=smooth, table=table)
     if config.reachability:
-        reach = reachability_term(waypoints, rollout.scene, config)
+        reach = reachability_at(waypoints, base, config)
         per_world_loss = per_world_loss + config.w_reach * reach
         terms["reach"] = reach
     terms["loss"] = per_world_loss
-    return jnp.sum(per_world_loss), terms
+    return per_world_loss, terms
+
+
+def arm_base(config: OptimConfig, scene) -> jax.Array:
+    """Robot B's arm base ``(7,)``: ``config.arm_base_pose`` or the default placement beside ``scene``
+    (a constant of the static scene, so the jitted step compiles once per rollout)."""
+    return jnp.asarray(arm.resolve_arm_base_pose(config.arm_base_pose, scene))
 
 
 def reachability_term(waypoints: jax.Array, scene, config: OptimConfig) -> jax.Array:
-    """Per-world arm reachability cost ``(B,)`` of rigid-body ``waypoints (B, K, 7)`` (summed over K).
+    """Per-world arm reachability cost ``(B,)`` of rigid-body ``waypoints (B, K, 7)`` (summed over K),
+    the arm standing at :func:`arm_base`."""
+    return reachability_at(waypoints, arm_base(config, scene), config)
 
-    The arm base is ``config.arm_base_pose`` or, if ``None``, ``smdjax.arm.default_arm_base_pose(scene)``
-    (a constant of the static scene, so the jitted step compiles once per rollout).
-    """
-    base = jnp.asarray(arm.resolve_arm_base_pose(config.arm_base_pose, scene))
+
+def reachability_at(waypoints: jax.Array, base: jax.Array, config: OptimConfig) -> jax.Array:
+    """:func:`reachability_term` with the arm standing at ``base (7,)``."""
     tcp = arm.tcp_poses(waypoints, config.tcp_in_rigid)
     return jnp.sum(_reachability_cost(tcp, base), axis=-1)
 
@@ -298,13 +328,9 @@ def optimize_stage(
       step_fn: the result of :func:`make_stage_step` to reuse its compilation.
     """
     t0 = time.perf_counter()
-    b = rollout.num_worlds
     k = reference.shape[0]
-    rng = np.random.default_rng(config.seed)
     delta = jnp.zeros((k, 6), jnp.float32) if init_deltas is None else jnp.asarray(init_deltas, jnp.float32)
-    noise = rng.normal(scale=config.smoothing_std, size=(b, k, 6)).astype(np.float32)
-    noise[0] = 0.0  # world 0 evaluates the iterate itself
-    noise = jnp.asarray(noise)
+    noise = smoothing_noise(config, rollout.num_worlds, k)
     step, optimizer = step_fn or make_stage_step(rollout, config)
     opt_state = optimizer.init(delta)
     args = (
@@ -314,56 +340,80 @@ def optimize_stage(
         jnp.asarray(grasp_targets, jnp.float32),
         jax.tree_util.tree_map(jnp.asarray, problem),
     )
-    history = []
-    initial_terms = None
-    terms_history = []
-    best_delta, best_loss, best_terms = np.asarray(delta), np.inf, None
+    log = StageLog(config, delta)
     for i in range(config.steps):
         new_delta, opt_state, _, terms = step(delta, opt_state, noise, *args)
+        loss = log.add(i, delta, terms)
+        if progress is not None:
+            progress(i, loss)
+        delta = new_delta
+        if int(opt_state.notfinite_count) >= config.max_nonfinite:
+            log.stopped_at = i + 1
+            break
+    return log.result(args[0], args[1], rollout.num_frames, int(opt_state.total_notfinite), t0)
+
+
+def smoothing_noise(config: OptimConfig, num_worlds: int, num_waypoints: int) -> jax.Array:
+    """The smoothing perturbations ``(B, K, 6)`` of one stage (seeded by ``config.seed``; world 0 is 0)."""
+    rng = np.random.default_rng(config.seed)
+    noise = rng.normal(scale=config.smoothing_std, size=(num_worlds, num_waypoints, 6)).astype(np.float32)
+    noise[0] = 0.0  # world 0 evaluates the iterate itself
+    return jnp.asarray(noise)
+
+
+class StageLog:
+    """The record of one stage's iterations: per-world losses, terms, the best iterate (lowest loss
+    of world 0), early stop; :meth:`result` is the stage's :class:`OptimResult`."""
+
+    def __init__(self, config: OptimConfig, delta: jax.Array):
+        self.config = config
+        self.history: list = []
+        self.terms_history: list = []
+        self.best_delta, self.best_loss, self.best_terms = np.asarray(delta), np.inf, None
+        self.stopped_at: int | None = None  # iterations run when ``max_nonfinite`` stopped the stage
+
+    def add(self, i: int, delta: jax.Array, terms: dict) -> float:
+        """Iteration ``i`` evaluated ``delta (K, 6)`` with per-world ``terms`` (each ``(B,)``); returns
+        world 0's loss. Raises :class:`OptimizationError` if the first loss is not finite."""
         per_world = np.asarray(terms["loss"])
         if not np.isfinite(per_world[0]) and i == 0:
             raise OptimizationError("the initial loss is not finite: check the keypoints and the rollout")
-        if per_world[0] < best_loss:
-            best_delta, best_loss = np.asarray(delta), float(per_world[0])
-            best_terms = {key: float(np.asarray(v)[0]) for key, v in terms.items()}
-        history.append(per_world)
-        terms_history.append({key: float(np.asarray(v)[0]) for key, v in terms.items()})
-        if initial_terms is None:
-            initial_terms = terms_history[0]
-        if progress is not None:
-            progress(i, float(per_world[0]))
-        delta = new_delta
-        if int(opt_state.notfinite_count) >= config.max_nonfinite:
-            stopped_at = i + 1
-            break
-    else:
-        stopped_at = None
-    if best_terms is None:
-        raise OptimizationError("every iterate had a non-finite loss")
-    skipped = int(opt_state.total_notfinite)
-    if skipped:
-        stop = (
-            ""
-            if stopped_at is None
-            else f"; stopped after {stopped_at} iterations ({config.max_nonfinite} consecutive non-finite gradients)"
+        first = {key: float(np.asarray(v)[0]) for key, v in terms.items()}
+        if per_world[0] < self.best_loss:
+            self.best_delta, self.best_loss, self.best_terms = np.asarray(delta), float(per_world[0]), first
+        self.history.append(per_world)
+        self.terms_history.append(first)
+        return float(per_world[0])
+
+    def result(self, reference: jax.Array, start_pose: jax.Array, num_frames: int, skipped: int, t0: float):
+        """The best iterate's poses and the record (``skipped``: updates skipped as non-finite)."""
+        config = self.config
+        if self.best_terms is None:
+            raise OptimizationError("every iterate had a non-finite loss")
+        if skipped:
+            stop = (
+                ""
+                if self.stopped_at is None
+                else f"; stopped after {self.stopped_at} iterations ({config.max_nonfinite} consecutive "
+                "non-finite gradients)"
+            )
+            warnings.warn(
+                f"optimize_stage: {skipped} of {config.steps} updates were skipped because the gradient was "
+                f"NaN/inf{stop} (check the rollout's gradient, e.g. with jax_debug_nans)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        waypoints = geometry.pose_retract(reference, jnp.asarray(self.best_delta))
+        poses = interpolate_waypoints(start_pose, waypoints, num_frames)
+        return OptimResult(
+            poses=np.asarray(poses),
+            waypoints=np.asarray(waypoints),
+            deltas=self.best_delta,
+            best_world=0,
+            loss_history=np.asarray(self.history),
+            terms=self.best_terms,
+            initial_terms=self.terms_history[0],
+            terms_history=self.terms_history,
+            wall_time=time.perf_counter() - t0,
+            skipped_steps=skipped,
         )
-        warnings.warn(
-            f"optimize_stage: {skipped} of {config.steps} updates were skipped because the gradient was "
-            f"NaN/inf{stop} (check the rollout's gradient, e.g. with jax_debug_nans)",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    waypoints = geometry.pose_retract(args[0], jnp.asarray(best_delta))
-    poses = interpolate_waypoints(args[1], waypoints, rollout.num_frames)
-    return OptimResult(
-        poses=np.asarray(poses),
-        waypoints=np.asarray(waypoints),
-        deltas=best_delta,
-        best_world=0,
-        loss_history=np.asarray(history),
-        terms=best_terms,
-        initial_terms=initial_terms,
-        terms_history=terms_history,
-        wall_time=time.perf_counter() - t0,
-        skipped_steps=skipped,
-    )

@@ -92,7 +92,7 @@ def _sweep_fingerprint(config) -> dict:
     return json.loads(json.dumps(data, default=str))
 
 
-def transfer_sweep(config, seeds, out_dir=None, progress=None) -> dict:
+def transfer_sweep(config, seeds, out_dir=None, progress=None, batch: int = 1) -> dict:
     """One-shot transfer: one demonstration (``config.demo_seed``) executed on each novel instance.
 
     Args:
@@ -105,6 +105,8 @@ def transfer_sweep(config, seeds, out_dir=None, progress=None) -> dict:
         ``rerun_unreadable`` in the result) and run again. ``summary.json`` is rewritten after every
         instance.
       progress: ``progress(row, resumed)`` after each instance (``row`` as in the returned rows).
+      batch: instances run this many at a time as one batched episode
+        (:func:`smdjax.batched.run_batched_episodes`, the same outcomes as one by one); 1: one by one.
 
     Returns:
       ``{"task", "demo_seed", "seeds", "ran", "successes", "failure_modules" (module -> count),
@@ -123,6 +125,8 @@ def transfer_sweep(config, seeds, out_dir=None, progress=None) -> dict:
     from ..errors import failure_module_of
     from ..io import ResultFileError, read_json, write_json_atomic
 
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
     fingerprint = _sweep_fingerprint(config)
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
@@ -162,29 +166,51 @@ def transfer_sweep(config, seeds, out_dir=None, progress=None) -> dict:
             )
         return stored
 
-    for seed in seeds:
-        seed = int(seed)
-        path = out / f"instance-{seed}.json" if out is not None else None
-        summary = stored_instance(path)
+    def failed(seed, err, t0):  # a crash is a failure with a cause, never hidden
+        return {
+            "task": config.task,
+            "seed": seed,
+            "demo_seed": int(config.demo_seed),
+            "success": False,
+            "failure_module": failure_module_of(err),
+            "failure": f"{type(err).__name__}: {err}",
+            "traceback": "".join(traceback.format_exception(err)),
+            "wall_time_s": time.perf_counter() - t0,
+        }
+
+    def run(chunk):  # the summaries of the instances of ``chunk``, run together
+        t0 = time.perf_counter()
+        configs = [dataclasses.replace(config, seed=seed) for seed in chunk]
+        try:
+            if len(chunk) == 1:
+                outcomes = [pipeline.run_episode(configs[0])]
+            else:
+                from .. import batched
+
+                outcomes = batched.run_batched_episodes(configs)
+        except Exception as err:
+            outcomes = [err] * len(chunk)
+        return {
+            seed: failed(seed, o, t0) if isinstance(o, BaseException) else o.summary for seed, o in zip(chunk, outcomes)
+        }
+
+    order = [int(seed) for seed in seeds]
+    paths = {seed: out / f"instance-{seed}.json" if out is not None else None for seed in order}
+    stored = {seed: stored_instance(paths[seed]) for seed in order}
+    todo = [seed for seed in order if stored[seed] is None]
+    chunks = {seed: todo[i - i % batch : i - i % batch + batch] for i, seed in enumerate(todo)}
+    fresh: dict = {}
+    for seed in order:
+        summary = stored[seed]
         resumed = summary is not None
         if summary is None:
-            t0 = time.perf_counter()
-            try:
-                summary = pipeline.run_episode(dataclasses.replace(config, seed=seed)).summary
-            except Exception as err:  # a crash is a failure with a cause, never hidden
-                summary = {
-                    "task": config.task,
-                    "seed": seed,
-                    "demo_seed": int(config.demo_seed),
-                    "success": False,
-                    "failure_module": failure_module_of(err),
-                    "failure": f"{type(err).__name__}: {err}",
-                    "traceback": traceback.format_exc(),
-                    "wall_time_s": time.perf_counter() - t0,
-                }
-            summary["sweep_config"] = fingerprint
-            if path is not None:
-                write_json_atomic(path, summary)
+            if seed not in fresh:
+                fresh.update(run(chunks[seed]))
+                for s in chunks[seed]:
+                    fresh[s]["sweep_config"] = fingerprint
+                    if paths[s] is not None:
+                        write_json_atomic(paths[s], fresh[s])
+            summary = fresh[seed]
         success = bool(summary.get("success"))
         row = {
             "seed": seed,
