@@ -1,40 +1,96 @@
-"""One self-contained dense-model job: generate data, train the three stages, evaluate, time.
+"""One self-contained dense-model job: generate data, train variants side by side, evaluate, time.
 
-Meant for one device call (no Hydra needed; plain JSON/YAML config). Writes into ``--out``:
-``job.log`` (stdout), ``eval.json`` (table on the task test sets and on the harder ``full`` test
-sets, for xyz / teacher / distilled / fine-tuned / the previously committed checkpoint),
-``speed.json`` (embed timings on this machine, training steps/s), ``models.tar`` (the three
-exported stage models with their histories and loss curves) and ``finetune/`` (the exported
-fine-tuned model, the candidate for ``smdjax/dense/checkpoints/default``).
+Meant for one device call (no Hydra needed; plain YAML config). The data set is generated once
+(``--workers`` processes); then each variant (``--variants``: ``normals`` = the config as written,
+``xyz`` = the same with ``normal_features: false``, the ablation) trains in its own process on the
+same GPU at the same time (the networks are small and latency-bound, so two share a GPU well).
+Writes into ``--out``: ``job.log``, ``eval.json`` (the run's own development test sets, every
+variant and stage, the xyz baseline), ``speed.json`` (``embed`` of a 4096-point cloud through the
+old path, sequential FPS, and the new one, blocked FPS, on the same network, and a batch of 8
+clouds) and ``<variant>.tar`` (exported models, histories, loss curves).
 
-    python experiments/dense_gpu_job.py --config experiments/conf/dense/train_task.yaml --out /tmp/dense_job
-    python experiments/dense_gpu_job.py --config experiments/conf/dense/train_task.yaml --out /tmp/smoke --smoke
+    python experiments/dense_gpu_job.py --config experiments/conf/dense/train_sim_gpu.yaml --out OUT
+    python experiments/dense_gpu_job.py --config experiments/conf/dense/train_sim_gpu.yaml --out /tmp/smoke --smoke
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
-import shutil
+import subprocess
+import sys
 import tarfile
 import time
 from pathlib import Path
+
+VARIANTS = ("normals", "xyz")
 
 
 def _load_config(path: Path) -> dict:
     import yaml
 
-    cfg = yaml.safe_load(path.read_text())
-    return cfg
+    return yaml.safe_load(path.read_text())
 
 
-def test_sets(data_cfg, workers: int, progress: bool) -> dict:
-    """Only the two test splits of ``data_cfg`` (no training splits generated)."""
-    from smdjax.dense import data as data_lib
+def variant_config(cfg: dict, variant: str, smoke: bool) -> dict:
+    """The train config of ``variant`` (``xyz``: no normal features), shrunk with ``smoke``."""
+    cfg = copy.deepcopy(cfg)
+    train = cfg["train"]
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; known: {VARIANTS}")
+    if smoke:
+        train["data"].update(train_objects=1, novel_objects=1, flat_per_object=2, mild_per_object=2,
+                             train_per_object=2, test_per_object=2, num_points=128, sim_views=1)  # fmt: skip
+        for st in ("teacher", "distill", "finetune"):
+            train[st].update(steps=3, batch_size=2, warmup_steps=1, max_seconds=None)
+        for net in ("teacher_network", "student_network"):
+            train[net] = {**train[net], "preset": "tiny"}
+    for net in ("teacher_network", "student_network"):
+        if variant == "xyz":
+            train[net] = {**train[net], "normal_features": False}
+    return train
 
-    return {s: data_lib.generate_split(data_cfg, s, progress, workers) for s in ("test_seen", "test_novel")}
+
+def train_variant(args) -> None:
+    """Child process: train one variant into ``--workdir`` (the data set is already cached)."""
+    from smdjax.dense import train as train_lib
+
+    train = variant_config(_load_config(args.config), args.variant, args.smoke)
+    t = time.time()
+    train_lib.train_from_config(
+        {"workdir": str(args.workdir), "stages": list(train_lib.STAGES), "progress": False, "train": train}
+    )
+    print(f"[{args.variant}] training done in {time.time() - t:.0f} s", flush=True)
+
+
+def speed(model, out: dict) -> None:
+    """``embed`` timings of ``model`` with its own sampler and with the sequential FPS (the old path)."""
+    import numpy as np
+    from flax import nnx
+
+    from smdjax.dense import embed_batch
+    from smdjax.dense import evaluate as ev
+    from smdjax.dense.checkpoint import flatten_params
+    from smdjax.dense.network import make_network
+
+    fps_cfg = dataclasses.replace(model.config, sampler="fps")
+    fps_model = nnx.eval_shape(lambda: make_network(fps_cfg))
+    graph, state = nnx.split(fps_model)
+    nnx.replace_by_pure_dict(state, nnx.to_pure_dict(nnx.split(model)[1]))
+    fps_model = nnx.merge(graph, state)
+    assert set(flatten_params(fps_model)) == set(flatten_params(model))
+    for name, m in (("blocked_fps", model), ("sequential_fps", fps_model)):
+        for n in (4096, 1024):
+            out[f"{name}_embed_{n}"] = ev.embed_speed(m, n, repeats=20, max_points=None)
+    clouds = [np.random.default_rng(i).uniform(-0.3, 0.3, (4096, 3)).astype(np.float32) for i in range(8)]
+    embed_batch(model, clouds, max_points=None)
+    t = time.perf_counter()
+    for _ in range(5):
+        embed_batch(model, clouds, max_points=None)
+    out["blocked_fps_embed_batch_8x4096_ms_per_cloud"] = 1000 * (time.perf_counter() - t) / 40
 
 
 def main():
@@ -42,79 +98,77 @@ def main():
     p.add_argument("--config", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--workdir", type=Path, default=Path("/tmp/dense_run"))
-    p.add_argument("--cache", type=Path, default=Path("/tmp/dense_cache"))
     p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 2))
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--variant", default=None, help=argparse.SUPPRESS)  # child process
     p.add_argument("--smoke", action="store_true", help="tiny data and a few steps (CPU check)")
-    p.add_argument("--skip-previous", action="store_true", help="do not evaluate the committed checkpoint")
     args = p.parse_args()
+    if args.variant is not None:
+        return train_variant(args)
     args.out.mkdir(parents=True, exist_ok=True)
-    os.environ.setdefault("SMDJAX_DENSE_CACHE", str(args.cache))
     os.environ["SMDJAX_DENSE_WORKERS"] = str(args.workers)
+    from smdjax.dense import data as data_lib
+    from smdjax.dense import train as train_lib
+
+    t_job = time.time()
+    variants = args.variants.split(",")
+    trains = {v: variant_config(_load_config(args.config), v, args.smoke) for v in variants}
+    data_cfg = train_lib.train_config_from_dict(trains[variants[0]]).data
+    t = time.time()
+    dataset = data_lib.load_dataset(data_cfg, progress=False)
+    print(f"data generated in {time.time() - t:.0f} s ({args.workers} workers)", flush=True)
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false", "XLA_PYTHON_CLIENT_MEM_FRACTION": "0.4"}
+    procs = {
+        v: subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                "--config",
+                str(args.config),
+                "--out",
+                str(args.out),
+                "--workdir",
+                str(args.workdir / v),
+                "--variant",
+                v,
+            ]
+            + (["--smoke"] if args.smoke else []),
+            env=env,
+        )  # fmt: skip
+        for v in variants
+    }
+    failed = [v for v, pr in procs.items() if pr.wait() != 0]
+    print(f"training of {variants} done in {time.time() - t_job:.0f} s; failed: {failed}", flush=True)
+    for v in variants:
+        with tarfile.open(args.out / f"{v}.tar", "w") as tar:
+            for s in train_lib.STAGES:
+                d = args.workdir / v / s
+                for f in ("model/params.npz", "model/model.json", "history.json", "loss.png"):
+                    if (d / f).exists():
+                        tar.add(d / f, arcname=f"{v}/{s}/{f}")
 
     import jax
 
     from smdjax.dense import evaluate as ev
-    from smdjax.dense import train as train_lib
     from smdjax.dense.checkpoint import DEFAULT_CHECKPOINT, load_model
 
-    t_job = time.time()
-    cfg = _load_config(args.config)
-    train = cfg["train"]
-    if args.smoke:
-        train["data"].update(train_objects=2, novel_objects=1, flat_per_object=2, mild_per_object=2,
-                             train_per_object=3, test_per_object=2, num_points=128)  # fmt: skip
-        for st in ("teacher", "distill", "finetune"):
-            train[st].update(steps=3, batch_size=2, warmup_steps=1, max_seconds=None)
-        for net in ("teacher_network", "student_network"):
-            train[net] = {"preset": "tiny", "canonical_frame": False}
-    print("devices", jax.devices(), flush=True)
-    t = time.time()
-    if args.workdir.exists():
-        shutil.rmtree(args.workdir)
-    out = train_lib.train_from_config(
-        {"workdir": str(args.workdir), "stages": list(train_lib.STAGES), "progress": False, "train": train}
-    )
-    train_s = time.time() - t
-    print(f"training done in {train_s:.0f} s", flush=True)
-
-    # evaluation: task test sets (the run's data) and the harder 'full' sets of the same objects
-    train_cfg = train_lib.train_config_from_dict(train)
-    data_task = train_cfg.data
-    data_full = dataclasses.replace(data_task, train_level="full", test_level="full")
     methods = {"xyz": "xyz"}
-    for s in train_lib.STAGES:
-        methods[s] = load_model(Path(out[s]))
-    if not (args.smoke or args.skip_previous):
-        methods["previous_committed"] = load_model(DEFAULT_CHECKPOINT)
-    results = {}
-    for name, dcfg in (("task", data_task), ("full", data_full)):
-        t = time.time()
-        ds = test_sets(dcfg, args.workers, False)
-        results[name] = ev.evaluate_methods(methods, ds, progress=False)
-        print(f"== {name} test sets ({time.time() - t:.0f} s)\n" + ev.results_table(results[name]), flush=True)
-    (args.out / "eval.json").write_text(json.dumps({"results": results, "config": train}, indent=2))
-
-    # speed on this machine
-    model = methods["finetune"]
-    speed = {"device": str(jax.devices()[0]), "train_seconds": train_s}
-    for n in (4096, 2048, 1024):
-        speed[f"embed_{n}"] = ev.embed_speed(model, n, repeats=20, max_points=None)
-    hist = {}
-    for s in train_lib.STAGES:
-        meta = json.loads((Path(out[s]) / "model.json").read_text())["metadata"]
-        hist[s] = {k: meta.get(k) for k in ("steps", "seconds", "first_step_seconds", "steps_per_second")}
-        hist[s]["final_loss"] = meta.get("final_loss")
-    speed["stages"] = hist
-    print(json.dumps(speed, indent=2), flush=True)
-    (args.out / "speed.json").write_text(json.dumps(speed, indent=2))
-
-    shutil.copytree(out["finetune"], args.out / "finetune")
-    with tarfile.open(args.out / "models.tar", "w") as tar:
+    for v in variants:
         for s in train_lib.STAGES:
-            d = args.workdir / s
-            for f in ("model/params.npz", "model/model.json", "history.json", "loss.png"):
-                if (d / f).exists():
-                    tar.add(d / f, arcname=f"{s}/{f}")
+            path = args.workdir / v / s / "model"
+            if (path / "model.json").is_file():
+                methods[f"{v}/{s}"] = load_model(path)
+    ds = {s: dataset[s] for s in ("test_seen", "test_novel")}
+    results = ev.evaluate_methods(methods, ds, progress=False)
+    print("== development test sets\n" + ev.results_table(results), flush=True)
+    (args.out / "eval.json").write_text(json.dumps({"results": results, "config": trains}, indent=2))
+    timing = {"device": str(jax.devices()[0])}
+    timing["previous_checkpoint_embed_4096"] = ev.embed_speed(load_model(DEFAULT_CHECKPOINT), 4096, 20, None)
+    best = methods.get(f"{variants[0]}/finetune")
+    if best is not None:
+        speed(best, timing)
+    print(json.dumps(timing, indent=2), flush=True)
+    (args.out / "speed.json").write_text(json.dumps(timing, indent=2))
     print(f"job done in {time.time() - t_job:.0f} s", flush=True)
 
 

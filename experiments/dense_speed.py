@@ -1,9 +1,12 @@
-"""Speed of the dense model on this machine: embed() of one cloud and fine-tuning steps/s.
+"""Speed of the dense model on this machine: embed() of one cloud, old path beside new, and training.
 
-    python experiments/dense_speed.py [--checkpoint DIR] [--out speed.json]
+    python experiments/dense_speed.py [--checkpoint DIR] [--out speed.json] [--no-train]
 
 Embedding: median of 20 calls of :func:`smdjax.dense.embed` on a random 4096 / 2048 / 1024-point
-cloud after compilation (every point embedded directly). Training: steps/s of the fine-tuning
+cloud after compilation (every point embedded directly), for the checkpoint's network with the
+sequential FPS (the old path) and with the blocked parallel FPS (the new one), side by side in one
+process, plus :func:`smdjax.dense.embed_batch` of 8 clouds of 4096 points (per cloud).
+Training: steps/s of the fine-tuning
 step (L_CD + L_CO + L_C2F, fwd + bwd + AdamW) of the checkpoint's network on random clouds with
 template coordinates, for triplet batches of 2 and 8, 512 points per cloud, after compilation.
 """
@@ -69,16 +72,28 @@ def main():
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--no-train", action="store_true")
     args = p.parse_args()
+    import dataclasses
+
     import jax
 
-    from smdjax.dense import load_model
+    from smdjax.dense import embed_batch, load_model
+    from smdjax.dense.checkpoint import with_config
     from smdjax.dense.evaluate import embed_speed
 
     model = load_model() if args.checkpoint == "default" else load_model(args.checkpoint)
     out = {"device": str(jax.devices()[0]), "embed": {}, "train": []}
-    for n in (4096, 2048, 1024):
-        out["embed"][str(n)] = embed_speed(model, n, repeats=20, max_points=None)
-        print(n, json.dumps(out["embed"][str(n)]), flush=True)
+    for sampler in ("fps", "blocked"):
+        m = with_config(model, dataclasses.replace(model.config, sampler=sampler))
+        for n in (4096, 2048, 1024):
+            out["embed"][f"{sampler}_{n}"] = embed_speed(m, n, repeats=20, max_points=None)
+            print(sampler, n, json.dumps(out["embed"][f"{sampler}_{n}"]), flush=True)
+        clouds = [np.random.default_rng(i).uniform(-0.3, 0.3, (4096, 3)).astype(np.float32) for i in range(8)]
+        embed_batch(m, clouds, max_points=None)
+        t = time.perf_counter()
+        for _ in range(3):
+            embed_batch(m, clouds, max_points=None)
+        out["embed"][f"{sampler}_batch8x4096_ms_per_cloud"] = 1000 * (time.perf_counter() - t) / 24
+        print(sampler, "batch of 8 x 4096, ms per cloud", out["embed"][f"{sampler}_batch8x4096_ms_per_cloud"])
     if not args.no_train:
         for batch in (2, 8):
             out["train"].append(train_speed(model.config, batch, 512))

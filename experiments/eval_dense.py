@@ -1,19 +1,29 @@
-"""Evaluate the dense model stages against the xyz baseline; writes JSON and a markdown table.
+"""Dense keypoint transfer to held-out shapes in simulated deformed states (the dense model's figure).
 
-    python experiments/eval_dense.py --config-name eval [key=value ...]
+    python experiments/eval_dense.py [checkpoint=DIR] [seeds=[10000,10001]] [max_states=4]
 
-Thin entry point: parses the Hydra config and calls :func:`smdjax.dense.evaluate.evaluate_run`.
+Prints a per-family table (share of the skeleton keypoints and of the tool keypoints within
+2.5 / 5 / 10% of the diagonal, the xyz baseline beside each), the confidence reliability table,
+and as its last line ``worst family within 5% of the diagonal: 0.NN (<family>)``. Thin entry
+point: :func:`smdjax.dense.keypoint_eval.run`. The evaluation of a training run's own test sets
+is ``python experiments/eval_dense.py --config-name eval_run``.
 """
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from smdjax.dense.evaluate import evaluate_run
-
 
 @hydra.main(config_path="conf/dense", config_name="eval", version_base=None)
 def main(cfg: DictConfig) -> None:
-    evaluate_run(**OmegaConf.to_container(cfg, resolve=True))
+    cfg = OmegaConf.to_container(cfg, resolve=True)
+    if cfg.pop("mode", "keypoints") == "run":
+        from smdjax.dense.evaluate import evaluate_run
+
+        evaluate_run(**cfg)
+    else:
+        from smdjax.dense.keypoint_eval import run
+
+        run(**cfg)
 
 
 if __name__ == "__main__":

@@ -11,10 +11,12 @@ import pytest
 import smdjax.dense as dense
 from smdjax.dense import checkpoint, data, evaluate
 
-# A small set generated with a seed the checkpoint never saw (other objects and deformations), in
-# the task distribution the checkpoint is trained for (objects on the table seen by the task
-# cameras, docs/dense.md): the test splits only, so generation stays fast.
+# A small set in the task distribution the checkpoint is trained for (the tasks' own objects on the
+# table seen by the task cameras, docs/dense.md), with a data seed the checkpoint never saw: new
+# deformations of task seed 0 ("seen") and the held-out development object 900 ("novel"); the test
+# splits only, so generation stays fast.
 EVAL_DATA = data.DataConfig(
+    families=("racket", "hanger"),
     train_objects=1,
     novel_objects=1,
     test_per_object=3,
@@ -22,7 +24,6 @@ EVAL_DATA = data.DataConfig(
     seed=2024,
     train_level="task",
     test_level="task",
-    bag_puff_range=(0.004, 0.05),
 )
 # The committed model must beat the xyz baseline by this margin (share within 5% of the diagonal)
 # on held-out deformations of these unseen objects.
@@ -70,9 +71,10 @@ def test_embed_match_track_transfer(model, eval_set):
     kp = np.array([0, 10, 20])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", dense.LowConfidenceWarning)
-        positions, confidence = dense.track_keypoints(model, cloud, kp, cloud)
-    np.testing.assert_allclose(positions, cloud[kp], atol=1e-6)  # same cloud: the points themselves
-    assert confidence.shape == (3,) and np.all(confidence > 0.99)
+        res = dense.track_keypoints(model, cloud, kp, cloud)
+    np.testing.assert_allclose(res.positions, cloud[kp], atol=1e-6)  # same cloud: the points themselves
+    assert res.confidence.shape == (3,) and np.all(res.score > 0.99)
+    assert not res.low_confidence.any() and np.all((res.confidence > 0.5) & (res.confidence <= 1.0))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", dense.LowConfidenceWarning)
         res = dense.transfer_keypoints(model, cloud, cloud[kp] + 1e-4, s["points"][1][s["mask"][1]])

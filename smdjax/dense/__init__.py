@@ -9,15 +9,18 @@ API used by the rest of smdjax::
 
     model = load_model()                                   # committed checkpoint
     emb = embed(model, points)                             # (N, 3) [m] -> (N, 64)
+    embs = embed_batch(model, [points_a, points_b])        # one network call for several clouds
     idx, score = match(query_emb, target_points, target_emb)
     positions, confidence = track_keypoints(model, demo_points, demo_kp_idx, current_points)
     positions, confidence = transfer_keypoints(model, src_points, src_kp_xyz, target_points)
     tracker = KeypointTracker(model, ref_points, ref_kp_xyz)   # closed loop: embed the reference once
     positions, confidence = tracker(current_points)
+    rigid.transfer_rigid_keypoints(src_tool_body, src_kp_body, tool_body)   # C_dense^r (scaled ICP)
 
 The keypoint functions return a :class:`KeypointMatch` (it unpacks as ``positions, confidence``)
-that also holds ``low_confidence`` flags; a :class:`LowConfidenceWarning` is issued when any
-keypoint's score is below :data:`LOW_CONFIDENCE_THRESHOLD` or fails the cycle check.
+that also holds ``low_confidence`` flags (calibrated: see :mod:`smdjax.dense.calibration`); a
+:class:`LowConfidenceWarning` is issued when any keypoint is flagged. Every function takes an
+optional ``camera_centres (C, 3)`` [m] (orientation of the normals the model sees).
 Importing this package does no work (no JAX compilation, no file access).
 """
 
@@ -29,6 +32,7 @@ from smdjax.dense.matching import (
     KeypointTracker,
     LowConfidenceWarning,
     embed,
+    embed_batch,
     match,
     track_keypoints,
     transfer_keypoints,
@@ -45,6 +49,7 @@ __all__ = [
     "NetworkConfig",
     "PointNet2",
     "embed",
+    "embed_batch",
     "load_model",
     "make_network",
     "match",

@@ -150,4 +150,34 @@ def load_model(path: str | Path | None = None) -> PointNet2:
             )
         leaves.append(jnp.asarray(arrays[k], leaf.dtype))
     nnx.replace_by_pure_dict(state, jax.tree_util.tree_unflatten(treedef, leaves))
-    return nnx.merge(graphdef, state)
+    model = nnx.merge(graphdef, state)
+    calibration = meta.get("metadata", {}).get("calibration")
+    if calibration is not None:
+        from smdjax.dense.calibration import Calibration
+
+        try:
+            model.calibration = Calibration.from_dict(calibration)
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"dense checkpoint {path}: invalid calibration in {META_FILE} ({e})") from e
+    return model
+
+
+def update_metadata(path: str | Path, **entries) -> None:
+    """Set ``entries`` in the ``metadata`` of a checkpoint's ``model.json`` (parameters untouched,
+    so the checksum still holds); used to store a fitted calibration."""
+    path = Path(path)
+    meta = read_metadata(path)
+    meta["metadata"] = {**meta.get("metadata", {}), **entries}
+    (path / META_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True))
+
+
+def with_config(model: PointNet2, config: NetworkConfig) -> PointNet2:
+    """``model``'s parameters in a network of another ``config`` with the same parameter shapes
+    (e.g. another ``sampler``: the old sequential FPS beside the blocked one)."""
+    other = nnx.eval_shape(lambda: make_network(config, seed=0))
+    graphdef, state = nnx.split(other)
+    nnx.replace_by_pure_dict(state, nnx.to_pure_dict(nnx.split(model)[1]))
+    out = nnx.merge(graphdef, state)
+    if getattr(model, "calibration", None) is not None:
+        out.calibration = model.calibration
+    return out

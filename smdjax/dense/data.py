@@ -11,6 +11,12 @@ follows: two points correspond when their template coordinates agree (same objec
 deformations: vertex identity; two objects of one family: the shared template), and the
 family's ordered skeleton vertices give the cross-object pairs of L_CO.
 
+Task families (:data:`TASK_FAMILIES`: the racket bag, the peanuts bag, the hanger task's shirt and
+the book task's backpack) use the tasks' own objects (``task.build(config, seed)``), seen by the
+task cameras with the task's rigid tool and loose particles in the way, in procedural task-like
+states and, with ``sim_views``, in states simulated by the project's simulator
+(:mod:`smdjax.dense.sim_states`). Every sample records the camera centres (``viewpoints``).
+
 Splits (see :class:`DataConfig`):
 
 * ``flat``: near-flat canonical states of the training objects seen from above (planar teacher);
@@ -44,9 +50,14 @@ from smdjax.scenes import backpack as backpack_lib
 from smdjax.scenes import shirt as shirt_lib
 from smdjax.scenes.cloth import ClothMesh, make_pocket
 
-GENERATOR_VERSION = "smdjax.dense.data/2"
+GENERATOR_VERSION = "smdjax.dense.data/3"
 SPLITS = ("flat", "mild", "train", "test_seen", "test_novel")
 FAMILIES = ("bag", "shirt", "backpack")
+# Families whose objects are a task's own deformable (``task.build(config, seed)``), with its rigid
+# tool and loose particles as occluders; see :mod:`smdjax.dense.sim_states`.
+TASK_FAMILIES = ("racket", "peanuts", "hanger", "book")
+# First task seed of the held-out ("novel") objects of a task family (development seeds < 1000).
+NOVEL_TASK_SEED = 900
 # Padded length of the skeleton arrays (largest family skeleton: the bag's 2 x 8 x 5 = 80).
 MAX_SKELETON = 80
 # An observed point stands for a skeleton vertex when its noise-free position is this close [m].
@@ -90,6 +101,9 @@ class DataConfig:
         (the test splits use the exact task cameras).
       occluder_prob: chance of a random box (a stand-in for the rigid object / gripper) between
         the cameras and a ``task`` state.
+      sim_views: task families only: observations of every simulated state
+        (:mod:`smdjax.dense.sim_states`, cached for the training seeds) added to the ``train``
+        split (0: procedural states only).
     """
 
     families: tuple[str, ...] = FAMILIES
@@ -113,6 +127,7 @@ class DataConfig:
     bag_puff_range: tuple[float, float] = (0.004, 0.004)
     camera_jitter: float = 0.05
     occluder_prob: float = 0.5
+    sim_views: int = 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -487,20 +502,48 @@ def observe_state(
     out["skeleton_index"] = skel
     out["skeleton_valid"] = valid
     out["diag"] = np.float32(np.linalg.norm(np.ptp(vertices, axis=0)))
+    out["viewpoints"] = np.asarray([c.position for c in cameras], np.float32)
     return out
 
 
 # --------------------------------------------------------------------------------------------
 # Dataset generation and cache
 # --------------------------------------------------------------------------------------------
+def task_object(task: str, seed: int):
+    """``(ClothMesh, instance)`` of a task's deformable at rest (world frame) and its instance."""
+    from smdjax.tasks import get_task
+
+    inst = get_task(task).build({}, int(seed))
+    cloth = inst.scene.cloth
+    mesh = ClothMesh(
+        vertices=np.asarray(cloth.vertices, np.float64),
+        faces=np.asarray(cloth.faces, np.int32),
+        template=np.asarray(inst.deformable_template, np.float64),
+        skeleton=np.asarray(inst.deformable_skeleton, np.int32),
+        regions=dict(inst.regions),
+        family=task,
+    )
+    return mesh, inst
+
+
 def _object_list(config: DataConfig):
-    """``[(family_index, object_index_in_family, is_novel, mesh)]`` for every object."""
+    """``[(family_index, object_index_in_family, is_novel, mesh, instance or None)]`` for every object.
+
+    Task families use task seeds ``0..train_objects-1`` (training) and ``NOVEL_TASK_SEED + k``
+    (held out); the others draw random sizes from the family generator.
+    """
     objects = []
     for fi, family in enumerate(config.families):
         rng = np.random.default_rng([config.seed, 1000 + fi])
         for k in range(config.train_objects + config.novel_objects):
-            mesh = make_object(family, rng, config.mesh_spacing, config.bag_puff_range)
-            objects.append((fi, k, k >= config.train_objects, mesh))
+            novel = k >= config.train_objects
+            if family in TASK_FAMILIES:
+                seed = NOVEL_TASK_SEED + k - config.train_objects if novel else k
+                mesh, inst = task_object(family, seed)
+                objects.append((fi, k, novel, mesh, inst))
+            else:
+                mesh = make_object(family, rng, config.mesh_spacing, config.bag_puff_range)
+                objects.append((fi, k, novel, mesh, None))
     return objects
 
 
@@ -533,12 +576,64 @@ def sample_state(mesh: ClothMesh, rng: np.random.Generator, config: DataConfig, 
     return observe_state(mesh, verts, rng, config, top_down=False, cameras=cams, occluders=occluders)
 
 
+def _scene_occluders(instance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> tuple:
+    """The rigid tool and the loose particles of a task scene as occluders (all but the cloth)."""
+    meshes = obs_lib.scene_meshes(instance.scene, particle_q, rigid_pose)
+    return tuple(m for m in meshes if m.object_id != obs_lib.DEFORMABLE_ID)
+
+
+def sample_task_state(mesh, instance, rng, config: DataConfig, level: str, test: bool) -> dict:
+    """A state of a task's own object (:func:`deform_task` on its rest shape in the task's placement,
+    a yaw of up to ``task_yaw_range_deg`` / 2 about its centre) seen by the task cameras, hidden
+    in part by the task's rigid tool and loose particles (and a random box)."""
+    if level != "task":
+        return sample_state(mesh, rng, config, level, test)
+    rest = mesh.vertices
+    centre = rest.mean(0) * np.array([1.0, 1.0, 0.0])
+    local = dataclasses.replace(mesh, vertices=rest - centre)
+    rot = rotation_about(np.array([0, 0, 1.0]), _yaw(rng, 0.5 * config.task_yaw_range_deg))
+    verts = deform_task(local, rng) @ rot.T + centre + np.append(rng.uniform(-0.03, 0.03, 2), 0.0)
+    q = instance.scene.initial_positions().astype(np.float64)
+    q[: verts.shape[0]] = verts
+    return observe_sim_state(mesh, instance, q, np.asarray(instance.rigid_initial_pose), rng, config, test)
+
+
+def observe_sim_state(mesh, instance, particle_q, rigid_pose, rng, config: DataConfig, test: bool) -> dict:
+    """Observe a task scene at ``particle_q (P, 3)`` [m] / ``rigid_pose (7,)``: the cloth's points,
+    labelled as in :func:`observe_state`, with the rigid tool, loose particles and (with probability
+    ``occluder_prob`` / 2) a random box in the way; ``viewpoints (2, 3)`` are the camera centres."""
+    verts = np.asarray(particle_q, np.float64)[: mesh.num_vertices]
+    occluders = _scene_occluders(instance, particle_q, rigid_pose)
+    if rng.random() < 0.5 * config.occluder_prob:
+        occluders = (*occluders, random_occluder(verts, rng))
+    cams = task_cameras(None if test else rng, config.camera_jitter)
+    return observe_state(mesh, verts, rng, config, top_down=False, cameras=cams, occluders=occluders)
+
+
+def _sim_state_count(config: DataConfig, family: str, seed: int) -> int:
+    from smdjax.dense import sim_states
+
+    path = sim_states.state_file(sim_states.default_cache_dir(), sim_states.SimStatesConfig(), family, seed)
+    return int(np.load(path)["q"].shape[0]) if path.is_file() else 0
+
+
 def _generate_one(args) -> dict:
     config, split, gid, j = args
-    level, _, _ = _split_plan(config, split)
-    fi, _k, _, mesh = _object_list_cached(config)[gid]
+    level, per, _ = _split_plan(config, split)
+    fi, k, _, mesh, inst = _object_list_cached(config)[gid]
     rng = np.random.default_rng([config.seed, SPLITS.index(split), gid, j])
-    s = sample_state(mesh, rng, config, level, test=split.startswith("test"))
+    test = split.startswith("test")
+    if inst is None:
+        s = sample_state(mesh, rng, config, level, test)
+    elif j < per:
+        s = sample_task_state(mesh, inst, rng, config, level, test)
+    else:
+        from smdjax.dense import sim_states
+
+        path = sim_states.state_file(sim_states.default_cache_dir(), sim_states.SimStatesConfig(), mesh.family, k)
+        states = sim_states.load_states(path)
+        i = (j - per) // max(config.sim_views, 1)
+        s = observe_sim_state(mesh, inst, states["q"][i], states["rigid_pose"][i], rng, config, test)
     s.update(object_id=np.int32(gid), family_id=np.int32(fi), deformation_id=np.int32(j))
     return s
 
@@ -569,8 +664,14 @@ def generate_split(config: DataConfig, split: str, progress: bool = True, worker
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; known: {SPLITS}")
     _, per, novel = _split_plan(config, split)
-    objects = [i for i, o in enumerate(_object_list_cached(config)) if o[2] == novel]
-    jobs = [(config, split, gid, j) for gid in objects for j in range(per)]
+    object_list = _object_list_cached(config)
+    objects = [i for i, o in enumerate(object_list) if o[2] == novel]
+    jobs = []
+    for gid in objects:
+        extra = 0
+        if split == "train" and config.sim_views > 0 and object_list[gid][4] is not None:
+            extra = config.sim_views * _sim_state_count(config, object_list[gid][3].family, object_list[gid][1])
+        jobs += [(config, split, gid, j) for j in range(per + extra)]
     workers = default_workers() if workers is None else workers
     bar = dict(total=len(jobs), desc=f"dense data {split}", disable=not progress, leave=False)
     if workers > 1 and len(jobs) > 1:

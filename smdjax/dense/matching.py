@@ -5,11 +5,31 @@ compiled program; padding never changes the result). Clouds larger than ``max_po
 embedded on a seeded random subset and the embeddings interpolated back to every point
 (3-NN inverse distance, renormalised), which keeps a 4096-point cloud within the CPU budget.
 
-Confidence is never hidden: every keypoint result carries the best-match score (cosine
-similarity in ``[-1, 1]``) and a cycle-consistency error (match forward, then back, distance [m]
-from the original keypoint); ``low_confidence`` flags scores under :data:`LOW_CONFIDENCE_THRESHOLD`
-or cycle errors above ``cycle_tol`` times the source cloud's bounding-box diagonal, and a
-:class:`LowConfidenceWarning` is issued whenever any keypoint is flagged.
+``embed_batch`` embeds several clouds in one call of the network (one padded batch).
+
+Keypoint transfer (:func:`transfer_keypoints`) places each keypoint by the displacement of its
+neighbourhood: every source point within ``support`` (a fraction of the source diagonal) of the
+keypoint is matched into the target (nearest neighbour in embedding space), and the keypoint
+moves by the weighted median of those points' displacements (weights: Gaussian in the distance
+to the keypoint times the match score). A keypoint hidden from the cameras (the bottom layer of a
+bag under the seen top layer) thus moves with the surface above it and keeps its offset from it;
+one wrong match does not move it. ``placement="match"`` is the plain best match of the keypoint's
+own (interpolated) embedding.
+
+Confidence is never hidden: every keypoint result carries the best-match ``score`` (cosine
+similarity in ``[-1, 1]``), a cycle-consistency error (match forward, then back, distance [m]
+from the original keypoint) and ``confidence`` in ``[0, 1]``: for a checkpoint with a
+calibration (``model.json`` metadata ``calibration``, fitted by
+:func:`smdjax.dense.calibration.fit_calibration` on development data) the estimated probability
+that the keypoint lies within 5% of the target's diagonal; otherwise the score clipped to
+``[0, 1]``. ``low_confidence`` flags confidences under the calibration's threshold or scores under
+``threshold`` (uncalibrated: the score under ``threshold``, default
+:data:`LOW_CONFIDENCE_THRESHOLD`, or cycle errors above ``cycle_tol`` times the source diagonal),
+and a :class:`LowConfidenceWarning` is issued whenever any keypoint is flagged.
+
+Normals-aware models (``normal_features``) orient their normals towards the cameras: every
+public function takes an optional ``camera_centres (C, 3)`` [m] in the clouds' frame (default: the
+cameras are above, +z).
 """
 
 from __future__ import annotations
@@ -42,8 +62,8 @@ class LowConfidenceWarning(UserWarning):
 
 
 @nnx.jit
-def _embed_padded(model: PointNet2, points: jax.Array, mask: jax.Array) -> jax.Array:
-    return model(points[None], mask[None])[0]
+def _embed_padded(model: PointNet2, points: jax.Array, mask: jax.Array, viewpoints) -> jax.Array:
+    return model(points, mask, viewpoints)
 
 
 @jax.jit
@@ -59,7 +79,69 @@ def _bucket(n: int) -> int:
     return int(np.ceil(n / BUCKETS[-1]) * BUCKETS[-1])
 
 
-def embed(model: PointNet2, points, mask=None, max_points: int | None = DEFAULT_MAX_POINTS) -> np.ndarray:
+def _check_cloud(points, mask, name="embed"):
+    points = np.asarray(points, np.float32)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name}: points must be (N, 3), got {points.shape}")
+    valid = np.ones(points.shape[0], bool) if mask is None else np.asarray(mask, bool)
+    if valid.shape != (points.shape[0],):
+        raise ValueError(f"{name}: mask must be ({points.shape[0]},), got {valid.shape}")
+    return points, valid
+
+
+def _viewpoints(camera_centres, count: int):
+    if camera_centres is None:
+        return None
+    c = np.asarray(camera_centres, np.float32).reshape(-1, 3)
+    if c.shape[0] == 0:
+        raise ValueError("camera_centres must be (C, 3) with C >= 1 or None")
+    return jnp.asarray(np.broadcast_to(c, (count, *c.shape)))
+
+
+def embed_batch(model: PointNet2, clouds, masks=None, max_points=DEFAULT_MAX_POINTS, camera_centres=None):
+    """Embeddings of several clouds in one network call: a list of ``(N_i, D)`` arrays.
+
+    Args:
+      clouds: sequence of ``(N_i, 3)`` [m] clouds; masks: optional sequence of ``(N_i,)`` bool.
+      max_points: as in :func:`embed`. camera_centres: optional ``(C, 3)`` [m], shared by all.
+    """
+    clouds = list(clouds)
+    masks = [None] * len(clouds) if masks is None else list(masks)
+    if len(masks) != len(clouds):
+        raise ValueError(f"embed_batch: {len(masks)} masks for {len(clouds)} clouds")
+    checked = [_check_cloud(c, m, "embed_batch") for c, m in zip(clouds, masks)]
+    subsets = []
+    for _, valid in checked:
+        idx = np.flatnonzero(valid)
+        sub = idx
+        if max_points is not None and idx.size > max_points:
+            sub = np.sort(np.random.default_rng(SUBSET_SEED).choice(idx, max_points, replace=False))
+        subsets.append((idx, sub))
+    size = _bucket(max([max(sub.size, 4) for _, sub in subsets] + [4]))
+    padded = np.zeros((len(clouds), size, 3), np.float32)
+    pmask = np.zeros((len(clouds), size), bool)
+    for b, ((points, _), (_, sub)) in enumerate(zip(checked, subsets)):
+        padded[b, : sub.size] = points[sub]
+        pmask[b, : sub.size] = True
+    emb = np.asarray(
+        _embed_padded(model, jnp.asarray(padded), jnp.asarray(pmask), _viewpoints(camera_centres, len(clouds)))
+    )
+    out = []
+    for b, ((points, _), (idx, sub)) in enumerate(zip(checked, subsets)):
+        e = np.zeros((points.shape[0], model.config.embed_dim), np.float32)
+        if sub.size == idx.size:
+            e[idx] = emb[b, : sub.size]
+        elif idx.size:
+            e[idx] = np.asarray(
+                _interpolate_embeddings(
+                    jnp.asarray(points[idx]), jnp.asarray(points[sub]), jnp.asarray(emb[b, : sub.size])
+                )
+            )
+        out.append(e)
+    return out
+
+
+def embed(model: PointNet2, points, mask=None, max_points: int | None = DEFAULT_MAX_POINTS, camera_centres=None):
     """Per-point unit-norm embeddings of one cloud.
 
     Args:
@@ -67,36 +149,16 @@ def embed(model: PointNet2, points, mask=None, max_points: int | None = DEFAULT_
       points: ``(N, 3)`` [m], any frame. mask: optional ``(N,)`` bool; masked-out rows get zeros.
       max_points: embed at most this many points directly (seeded random subset, the rest by
         interpolation); ``None`` always embeds every point.
+      camera_centres: optional ``(C, 3)`` [m] camera centres in the cloud's frame (orient the
+        normals of a ``normal_features`` model; default: cameras above, +z).
 
     Returns:
       ``(N, D)`` float32 numpy array; rows of valid points have unit norm.
     """
-    points = np.asarray(points, np.float32)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"embed: points must be (N, 3), got {points.shape}")
-    n = points.shape[0]
-    valid = np.ones(n, bool) if mask is None else np.asarray(mask, bool)
-    if valid.shape != (n,):
-        raise ValueError(f"embed: mask must be ({n},), got {valid.shape}")
-    dim = model.config.embed_dim
-    out = np.zeros((n, dim), np.float32)
-    idx = np.flatnonzero(valid)
-    if idx.size == 0:
-        return out
-    sub = idx
-    if max_points is not None and idx.size > max_points:
-        sub = np.sort(np.random.default_rng(SUBSET_SEED).choice(idx, max_points, replace=False))
-    size = _bucket(max(sub.size, 4))
-    padded = np.zeros((size, 3), np.float32)
-    padded[: sub.size] = points[sub]
-    pmask = np.zeros(size, bool)
-    pmask[: sub.size] = True
-    e = np.asarray(_embed_padded(model, jnp.asarray(padded), jnp.asarray(pmask)))[: sub.size]
-    if sub.size == idx.size:
-        out[idx] = e
-        return out
-    out[idx] = np.asarray(_interpolate_embeddings(jnp.asarray(points[idx]), jnp.asarray(points[sub]), jnp.asarray(e)))
-    return out
+    points, valid = _check_cloud(points, mask)
+    if not valid.any():
+        return np.zeros((points.shape[0], model.config.embed_dim), np.float32)
+    return embed_batch(model, [points], [valid], max_points, camera_centres)[0]
 
 
 def match(query_embeddings, target_points, target_embeddings, target_mask=None) -> tuple[np.ndarray, np.ndarray]:
@@ -126,12 +188,16 @@ class KeypointMatch:
     """Matched keypoints; unpacks as ``positions, confidence = result``.
 
     Attributes:
-      positions: ``(K, 3)`` [m] matched points on the target cloud.
-      confidence: ``(K,)`` best-match score in ``[-1, 1]``.
-      indices: ``(K,)`` indices of the matched target points.
+      positions: ``(K, 3)`` [m] keypoints on the target.
+      confidence: ``(K,)`` in ``[0, 1]``: with a calibrated checkpoint the estimated probability
+        that the keypoint is within 5% of the target's diagonal (see the module doc), else the
+        score clipped to ``[0, 1]``.
+      indices: ``(K,)`` indices of the best-matching target points.
       cycle_error: ``(K,)`` [m] distance between the source keypoint and the point the match maps
         back to on the source cloud.
-      low_confidence: ``(K,)`` bool, score below threshold or cycle error above tolerance.
+      low_confidence: ``(K,)`` bool, not to be used as an anchor (see the module doc).
+      score: ``(K,)`` best-match cosine score in ``[-1, 1]``.
+      spread: ``(K,)`` [m] disagreement of the neighbourhood's displacements (0 for other placements).
     """
 
     positions: np.ndarray
@@ -139,6 +205,8 @@ class KeypointMatch:
     indices: np.ndarray
     cycle_error: np.ndarray
     low_confidence: np.ndarray
+    score: np.ndarray | None = None
+    spread: np.ndarray | None = None
 
     def __iter__(self):
         yield self.positions
@@ -149,30 +217,80 @@ class KeypointMatch:
         return bool(np.any(self.low_confidence))
 
 
-def _keypoint_match(
-    source_points, source_emb, query_emb, query_pos, target_points, target_emb, threshold, cycle_tol, warn
-) -> KeypointMatch:
-    idx, score = match(query_emb, target_points, target_emb)
-    back, _ = match(target_emb[idx], source_points, source_emb)
-    cycle = np.linalg.norm(source_points[back] - query_pos, axis=-1).astype(np.float32)
-    diag = float(np.linalg.norm(np.ptp(source_points, axis=0)))
-    low = (score < threshold) | (cycle > cycle_tol * diag)
+def _diagonal(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.ptp(points, axis=0))) if points.shape[0] else 0.0
+
+
+def displacement_positions(source_points, keypoints, match_idx, match_weight, target_points, support):
+    """Keypoints moved by the weighted median displacement of their source neighbourhood.
+
+    Args:
+      source_points: ``(N, 3)`` [m]; keypoints: ``(K, 3)`` [m]; match_idx: ``(N,)`` target index
+        of every source point; match_weight: ``(N,)`` >= 0 (e.g. the match score);
+      target_points: ``(M, 3)`` [m]; support: radius [m] of the neighbourhood (Gaussian weights
+        of scale ``support / 2``; the 8 nearest source points always count).
+
+    Returns:
+      ``(positions (K, 3) [m], spread (K,) [m])``: spread is the weighted median distance of the
+      neighbourhood's displacements from the chosen one (how much they disagree).
+    """
+    disp = target_points[match_idx] - source_points  # (N, 3)
+    d = np.linalg.norm(keypoints[:, None, :] - source_points[None, :, :], axis=-1)  # (K, N)
+    near = np.argsort(d, axis=1)[:, : min(8, d.shape[1])]
+    inside = d < support
+    np.put_along_axis(inside, near, True, axis=1)
+    w = np.where(inside, np.exp(-((2.0 * d / max(support, 1e-9)) ** 2)) + 1e-6, 0.0) * match_weight[None, :]
+    w = np.maximum(w, 0.0)
+    w = np.where(w.sum(1, keepdims=True) > 0, w, inside.astype(np.float64))
+    shift = np.stack([_weighted_median(disp[:, a], w) for a in range(3)], axis=1)
+    spread = _weighted_median(np.linalg.norm(disp[None, :, :] - shift[:, None, :], axis=-1), w, rowwise=True)
+    return (keypoints + shift).astype(np.float32), spread.astype(np.float32)
+
+
+def _weighted_median(values, weights, rowwise=False):
+    """Weighted median of ``values (N,)`` (or ``(K, N)`` with ``rowwise``) under ``weights (K, N)``: ``(K,)``."""
+    v = values if rowwise else np.broadcast_to(values, weights.shape)
+    order = np.argsort(v, axis=1)
+    vs = np.take_along_axis(v, order, axis=1)
+    ws = np.take_along_axis(weights, order, axis=1)
+    c = np.cumsum(ws, axis=1)
+    k = np.argmax(c >= 0.5 * c[:, -1:], axis=1)
+    return vs[np.arange(vs.shape[0]), k]
+
+
+def _finish(model, positions, idx, score, cycle, spread, hidden, diag, threshold, cycle_tol, warn, what):
+    from smdjax.dense.calibration import calibrated_confidence
+
+    calibrated = calibrated_confidence(model, score, cycle, spread, hidden, diag)
+    if calibrated is None:
+        confidence = np.clip(score, 0.0, 1.0).astype(np.float32)
+        low = (score < threshold) | (cycle > cycle_tol * diag)
+    else:
+        confidence, low = calibrated
+        low = low | (score < threshold)
     result = KeypointMatch(
-        positions=np.asarray(target_points, np.float32)[idx],
-        confidence=score,
+        positions=np.asarray(positions, np.float32),
+        confidence=np.asarray(confidence, np.float32),
         indices=idx,
         cycle_error=cycle,
-        low_confidence=low,
+        low_confidence=np.asarray(low, bool),
+        score=np.asarray(score, np.float32),
+        spread=np.asarray(spread, np.float32),
     )
     if warn and result.any_low_confidence:
         warnings.warn(
-            f"dense matching: {int(low.sum())} of {low.size} keypoints have low confidence "
-            f"(score < {threshold} or cycle error > {cycle_tol:.0%} of the diagonal); "
-            f"min score {float(score.min()):.2f}",
+            f"dense {what}: {int(result.low_confidence.sum())} of {result.low_confidence.size} keypoints have low"
+            f" confidence; min score {float(score.min()):.2f}",
             LowConfidenceWarning,
             stacklevel=3,
         )
     return result
+
+
+def _hidden(points: np.ndarray, keypoints: np.ndarray, tol: float) -> np.ndarray:
+    """``(K,)`` bool: keypoint farther than ``tol`` [m] from every point (not seen by the cameras)."""
+    d = np.linalg.norm(keypoints[:, None, :] - points[None, :, :], axis=-1)
+    return d.min(axis=1) > tol
 
 
 def track_keypoints(
@@ -183,25 +301,35 @@ def track_keypoints(
     threshold: float = LOW_CONFIDENCE_THRESHOLD,
     cycle_tol: float = CYCLE_TOLERANCE,
     warn: bool = True,
+    camera_centres=None,
 ) -> KeypointMatch:
     """Track keypoints given as indices into the demonstration cloud onto today's observation.
 
     Args:
       model: dense model. demo_points: ``(N, 3)`` [m]. demo_keypoint_indices: ``(K,)`` ints into
       ``demo_points``. current_points: ``(M, 3)`` [m]. threshold / cycle_tol: low-confidence
-      criteria. warn: issue :class:`LowConfidenceWarning` when any keypoint is flagged.
+      criteria of an uncalibrated model. warn: issue :class:`LowConfidenceWarning` when any
+      keypoint is flagged. camera_centres: optional ``(C, 3)`` [m].
 
     Returns:
-      :class:`KeypointMatch` (``positions (K, 3)``, ``confidence (K,)``, ...).
+      :class:`KeypointMatch` (``positions (K, 3)``: the best-matching points, ``confidence (K,)``, ...).
     """
     demo_points = np.asarray(demo_points, np.float32)
     current_points = np.asarray(current_points, np.float32)
     kp = np.asarray(demo_keypoint_indices, np.int64)
-    demo_emb = embed(model, demo_points)
-    cur_emb = embed(model, current_points)
-    return _keypoint_match(
-        demo_points, demo_emb, demo_emb[kp], demo_points[kp], current_points, cur_emb, threshold, cycle_tol, warn
-    )
+    demo_emb, cur_emb = embed_batch(model, [demo_points, current_points], camera_centres=camera_centres)
+    idx, score = match(demo_emb[kp], current_points, cur_emb)
+    back, _ = match(cur_emb[idx], demo_points, demo_emb)
+    cycle = np.linalg.norm(demo_points[back] - demo_points[kp], axis=-1).astype(np.float32)
+    zeros = np.zeros(kp.size, np.float32)
+    return _finish(model, current_points[idx], idx, score, cycle, zeros, zeros.astype(bool),
+                   _diagonal(demo_points), threshold, cycle_tol, warn, "tracking")  # fmt: skip
+
+
+#: Neighbourhood radius of the displacement placement, as a fraction of the source diagonal.
+SUPPORT_FRACTION = 0.08
+#: A keypoint farther than this [m] from every source point counts as hidden in the source.
+HIDDEN_TOL = 0.015
 
 
 def transfer_keypoints(
@@ -212,25 +340,49 @@ def transfer_keypoints(
     threshold: float = LOW_CONFIDENCE_THRESHOLD,
     cycle_tol: float = CYCLE_TOLERANCE,
     warn: bool = True,
+    camera_centres=None,
+    placement: str = "displacement",
+    support: float = SUPPORT_FRACTION,
+    embeddings=None,
 ) -> KeypointMatch:
     """Transfer keypoints given as positions on a source cloud to a (novel) target object.
 
-    The embedding at each keypoint is interpolated from its 3 nearest source points, so the
-    keypoints need not be cloud points (mesh skeleton vertices, user annotations).
-
     Args:
-      source_points: ``(N, 3)`` [m]. source_keypoints: ``(K, 3)`` [m]. target_points: ``(M, 3)`` [m].
+      source_points: ``(N, 3)`` [m]. source_keypoints: ``(K, 3)`` [m] (need not be cloud points:
+        skeleton vertices, hidden ones included). target_points: ``(M, 3)`` [m].
+      threshold, cycle_tol: low-confidence criteria of an uncalibrated model.
+      camera_centres: optional ``(C, 3)`` [m] camera centres (same frame as both clouds).
+      placement: ``"displacement"`` (default: weighted median displacement of the keypoint's
+        source neighbourhood within ``support`` x the source diagonal, see the module doc) or
+        ``"match"`` (the best match of the keypoint's interpolated embedding).
+      embeddings: optional precomputed ``(source (N, D), target (M, D))`` embeddings.
 
     Returns:
-      :class:`KeypointMatch` on the target cloud.
+      :class:`KeypointMatch` on the target.
     """
+    if placement not in ("displacement", "match"):
+        raise ValueError(f"placement must be 'displacement' or 'match', got {placement!r}")
     source_points = np.asarray(source_points, np.float32)
     target_points = np.asarray(target_points, np.float32)
     kps = np.asarray(source_keypoints, np.float32).reshape(-1, 3)
-    src_emb = embed(model, source_points)
+    if embeddings is None:
+        src_emb, tgt_emb = embed_batch(model, [source_points, target_points], camera_centres=camera_centres)
+    else:
+        src_emb, tgt_emb = (np.asarray(e, np.float32) for e in embeddings)
     query = np.asarray(_interpolate_embeddings(jnp.asarray(kps), jnp.asarray(source_points), jnp.asarray(src_emb)))
-    tgt_emb = embed(model, target_points)
-    return _keypoint_match(source_points, src_emb, query, kps, target_points, tgt_emb, threshold, cycle_tol, warn)
+    idx, score = match(query, target_points, tgt_emb)
+    back, _ = match(tgt_emb[idx], source_points, src_emb)
+    cycle = np.linalg.norm(source_points[back] - kps, axis=-1).astype(np.float32)
+    diag = _diagonal(source_points)
+    hidden = _hidden(source_points, kps, HIDDEN_TOL)
+    if placement == "match":
+        positions, spread = target_points[idx], np.zeros(kps.shape[0], np.float32)
+    else:
+        all_idx, all_score = match(src_emb, target_points, tgt_emb)
+        positions, spread = displacement_positions(
+            source_points, kps, all_idx, np.clip(all_score, 0.0, 1.0), target_points, support * diag
+        )
+    return _finish(model, positions, idx, score, cycle, spread, hidden, diag, threshold, cycle_tol, warn, "transfer")
 
 
 def _refine(target_points: np.ndarray, scores: np.ndarray, idx: np.ndarray, k: int, temperature: float):
@@ -278,11 +430,13 @@ class KeypointTracker:
         warn: bool = False,
         hidden_offset: bool = True,
         hidden_tol: float = 0.015,
+        camera_centres=None,
     ):
         self.model = model
+        self.camera_centres = camera_centres
         self.reference_points = np.asarray(reference_points, np.float32)
         self.reference_keypoints = np.asarray(reference_keypoints, np.float32).reshape(-1, 3)
-        self.reference_embeddings = embed(model, self.reference_points)
+        self.reference_embeddings = embed(model, self.reference_points, camera_centres=camera_centres)
         self.query = np.asarray(
             _interpolate_embeddings(
                 jnp.asarray(self.reference_keypoints),
@@ -302,24 +456,13 @@ class KeypointTracker:
 
     def __call__(self, current_points) -> KeypointMatch:
         pts = np.asarray(current_points, np.float32)
-        emb = embed(self.model, pts)
+        emb = embed(self.model, pts, camera_centres=self.camera_centres)
         scores = self.query @ emb.T  # (K, M)
         idx = np.argmax(scores, axis=1)
         score = scores[np.arange(idx.size), idx].astype(np.float32)
         back = np.argmax(emb[idx] @ self.reference_embeddings.T, axis=1)
         cycle = np.linalg.norm(self.reference_points[back] - self.reference_keypoints, axis=-1).astype(np.float32)
-        low = (score < self.threshold) | (cycle > self.cycle_tol * self._diag)
-        result = KeypointMatch(
-            positions=_refine(pts, scores, idx, self.refine_k, self.refine_temperature) + self.offset,
-            confidence=score,
-            indices=idx,
-            cycle_error=cycle,
-            low_confidence=low,
-        )
-        if self.warn and result.any_low_confidence:
-            warnings.warn(
-                f"dense tracking: {int(low.sum())} of {low.size} keypoints have low confidence",
-                LowConfidenceWarning,
-                stacklevel=2,
-            )
-        return result
+        positions = _refine(pts, scores, idx, self.refine_k, self.refine_temperature) + self.offset
+        zeros = np.zeros(idx.size, np.float32)
+        return _finish(self.model, positions, idx, score, cycle, zeros, self.hidden, self._diag,
+                       self.threshold, self.cycle_tol, self.warn, "tracking")  # fmt: skip

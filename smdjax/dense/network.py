@@ -48,6 +48,12 @@ class NetworkConfig:
       canonical_frame: rotate the normalised cloud into its principal axes
         (:func:`smdjax.dense.ops.principal_frame`) so that arbitrary 3D poses reach the network in
         a consistent orientation (up to the sign ambiguities of symmetric shapes).
+      normal_features: the first level also sees each centre's surface normal (PCA of its ball,
+        oriented towards the cameras: ``viewpoints`` of :meth:`PointNet2.__call__`, or +z when
+        none are given), so a surface facing the camera and one facing away differ.
+      sampler: centre sampling, ``"fps"`` (exact sequential FPS) or ``"blocked"`` (FPS inside
+        ``sampler_blocks`` Z-order blocks in parallel, :func:`smdjax.dense.ops.sample_centers`).
+      sampler_blocks: blocks of the ``"blocked"`` sampler at the largest levels.
     """
 
     sa_points: tuple[int, ...] = (1024, 256, 64, 16)
@@ -60,8 +66,13 @@ class NetworkConfig:
     planar: bool = False
     xyz_features: bool = True
     canonical_frame: bool = True
+    normal_features: bool = False
+    sampler: str = "fps"
+    sampler_blocks: int = 8
 
     def __post_init__(self):
+        if self.sampler not in ("fps", "blocked"):
+            raise ValueError(f"sampler must be 'fps' or 'blocked', got {self.sampler!r}")
         n = len(self.sa_points)
         if not (len(self.sa_radii) == len(self.sa_neighbors) == len(self.sa_mlps) == len(self.fp_mlps) == n):
             raise ValueError("sa_points, sa_radii, sa_neighbors, sa_mlps and fp_mlps need one entry per level")
@@ -154,28 +165,37 @@ class SetAbstraction(nnx.Module):
     ``(centres (B, S, 3), pooled features (B, S, C_out), centre mask (B, S))``.
     """
 
-    def __init__(self, num_centers, radius, num_neighbors, in_features, widths, *, rngs: nnx.Rngs):
+    def __init__(
+        self, num_centers, radius, num_neighbors, in_features, widths, *, rngs: nnx.Rngs,
+        normals: bool = False, sampler: str = "fps", blocks: int = 8,
+    ):  # fmt: skip
         self.num_centers = num_centers
         self.radius = radius
         self.num_neighbors = num_neighbors
-        self.mlp = SharedMLP(in_features + 3, widths, rngs=rngs)
+        self.normals = normals
+        self.sampler, self.blocks = sampler, blocks
+        self.mlp = SharedMLP(in_features + 3 + (3 if normals else 0), widths, rngs=rngs)
 
-    def __call__(self, xyz, features, mask):
+    def __call__(self, xyz, features, mask, viewpoints=None):
         k = min(self.num_neighbors, xyz.shape[1])
 
-        def one(xyz_b, feat_b, mask_b):
-            centers_idx = ops.sample_centers(xyz_b, self.num_centers, mask_b)
+        def one(xyz_b, feat_b, mask_b, view_b):
+            centers_idx = ops.sample_centers(xyz_b, self.num_centers, mask_b, self.sampler, self.blocks)
             centers = xyz_b[centers_idx]
             center_mask = mask_b[centers_idx]
             idx, valid = ops.ball_query(centers, xyz_b, self.radius, k, mask_b)
             rel = (xyz_b[idx] - centers[:, None, :]) / self.radius
-            grouped = rel if feat_b is None else jnp.concatenate([rel, ops.take_rows(feat_b, idx)], axis=-1)
-            return centers, grouped, valid & center_mask[:, None], center_mask
+            parts = [rel] if feat_b is None else [rel, ops.take_rows(feat_b, idx)]
+            if self.normals:
+                n = ops.group_normals(rel, valid, ops.view_directions(centers, view_b))
+                parts.append(jnp.broadcast_to(n[:, None, :], rel.shape))
+            return centers, jnp.concatenate(parts, axis=-1), valid & center_mask[:, None], center_mask
 
-        if features is None:
-            centers, grouped, valid, center_mask = jax.vmap(lambda a, m: one(a, None, m))(xyz, mask)
+        feats = features if features is not None else jnp.zeros(xyz.shape[:2] + (0,), xyz.dtype)
+        if viewpoints is None:
+            centers, grouped, valid, center_mask = jax.vmap(lambda a, f, m: one(a, f, m, None))(xyz, feats, mask)
         else:
-            centers, grouped, valid, center_mask = jax.vmap(one)(xyz, features, mask)
+            centers, grouped, valid, center_mask = jax.vmap(one)(xyz, feats, mask, viewpoints)
         h = self.mlp(grouped)  # (B, S, k, C_out)
         h = jnp.where(valid[..., None], h, -jnp.inf)
         pooled = jnp.max(h, axis=2)
@@ -209,8 +229,14 @@ class PointNet2(nnx.Module):
         self.config = config
         sa, channels = [], [3]  # level-0 skip features: the normalised xyz
         c = 3 if config.xyz_features else 0
-        for s, r, k, widths in zip(config.sa_points, config.sa_radii, config.sa_neighbors, config.sa_mlps):
-            sa.append(SetAbstraction(s, r, k, c, widths, rngs=rngs))
+        levels = zip(config.sa_points, config.sa_radii, config.sa_neighbors, config.sa_mlps)
+        for i, (s, r, k, widths) in enumerate(levels):
+            sa.append(
+                SetAbstraction(
+                    s, r, k, c, widths, rngs=rngs, normals=config.normal_features and i == 0,
+                    sampler=config.sampler, blocks=config.sampler_blocks,
+                )
+            )  # fmt: skip
             c = widths[-1]
             channels.append(c)
         self.sa = nnx.List(sa)
@@ -224,18 +250,26 @@ class PointNet2(nnx.Module):
         self.head = SharedMLP(coarse, (config.head_width,), rngs=rngs)
         self.out = nnx.Linear(config.head_width, config.embed_dim, rngs=rngs)
 
-    def __call__(self, points: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    def __call__(self, points: jax.Array, mask: jax.Array | None = None, viewpoints: jax.Array | None = None):
+        """Embeddings ``(B, N, D)`` of ``points (B, N, 3)`` [m] with ``mask (B, N)``.
+
+        ``viewpoints``: optional ``(B, C, 3)`` [m] camera centres in the clouds' frame (used only
+        by ``normal_features``: normals are oriented towards them; ``None``: towards +z).
+        """
         if mask is None:
             mask = jnp.ones(points.shape[:2], bool)
         mask = jnp.asarray(mask, bool)
-        xyz, _, _ = jax.vmap(lambda p, m: ops.normalize_cloud(p, m, self.config.planar))(points, mask)
+        xyz, centroid, scale = jax.vmap(lambda p, m: ops.normalize_cloud(p, m, self.config.planar))(points, mask)
         if self.config.canonical_frame:
             xyz = jax.vmap(ops.principal_frame)(xyz, mask)
+        views = None
+        if viewpoints is not None and self.config.normal_features and not self.config.canonical_frame:
+            views = (jnp.asarray(viewpoints, points.dtype) - centroid[:, None, :]) / scale[:, None, None]
         levels = [(xyz, xyz, mask)]
         feats = xyz if self.config.xyz_features else None
         cur_xyz, cur_mask = xyz, mask
-        for layer in self.sa:
-            cur_xyz, feats, cur_mask = layer(cur_xyz, feats, cur_mask)
+        for i, layer in enumerate(self.sa):
+            cur_xyz, feats, cur_mask = layer(cur_xyz, feats, cur_mask, views if i == 0 else None)
             levels.append((cur_xyz, feats, cur_mask))
         coarse_xyz, coarse_feat, coarse_mask = levels[-1]
         for i, layer in enumerate(self.fp):

@@ -4,17 +4,19 @@ No custom ops: everything is ``jax.numpy`` / ``jax.lax`` and jits on CPU and GPU
 padded to a fixed size with a validity mask ``(N,)`` bool; padding never influences a valid
 output. Batched versions are obtained with ``jax.vmap`` (see :mod:`smdjax.dense.network`).
 
-Farthest point sampling has the semantics of :func:`smdjax.geometry.farthest_point_sampling`
-(same start, same tie-breaking, same masking; the tests check the indices are identical) but a
-structure-of-arrays loop body that carries the last chosen point: about 10x faster on CPU, which
-matters because FPS over the input cloud is the sequential part of the network. Distances use the
-matmul form ``|a|^2 + |b|^2 - 2 a.b`` (no ``(M, N, 3)`` temporary).
+Centres are sampled either by the exact sequential farthest point sampling of
+:func:`smdjax.geometry.farthest_point_sampling` (the only FPS implementation of the package) or by
+:func:`blocked_farthest_point_sampling`, which runs that FPS inside compact blocks of the cloud in
+parallel (the GPU path: FPS's loop, not arithmetic, bounds the network's latency there).
+Distances use the matmul form ``|a|^2 + |b|^2 - 2 a.b`` (no ``(M, N, 3)`` temporary).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+from smdjax import geometry
 
 # Added to interpolation distances [normalised units] so a coincident point gets a finite weight.
 INTERP_EPS = 1e-8
@@ -32,28 +34,71 @@ def farthest_point_sampling(
     start_index: int | jax.Array = 0,
     mask: jax.Array | None = None,
 ) -> jax.Array:
-    """Farthest point sampling ``(num_samples,)`` int32, identical to the geometry module's.
+    """Exact sequential farthest point sampling: :func:`smdjax.geometry.farthest_point_sampling`."""
+    return geometry.farthest_point_sampling(points, num_samples, start_index=start_index, mask=mask)
+
+
+# Bits per axis of the Morton (Z-order) key that orders a cloud into compact blocks.
+MORTON_BITS = 7
+
+
+def morton_order(points: jax.Array, mask: jax.Array) -> jax.Array:
+    """Indices ``(N,)`` sorting valid points of ``points (N, 3)`` along a Z-order curve, padding last.
+
+    Coordinates are quantised to :data:`MORTON_BITS` bits per axis inside the valid points'
+    bounding box; ties keep index order (stable sort).
+    """
+    big = jnp.asarray(1e9, points.dtype)
+    lo = jnp.min(jnp.where(mask[:, None], points, big), axis=0)
+    hi = jnp.max(jnp.where(mask[:, None], points, -big), axis=0)
+    cells = (1 << MORTON_BITS) - 1
+    q = jnp.clip((points - lo) / jnp.maximum(hi - lo, 1e-9) * cells, 0, cells).astype(jnp.int32)
+    key = jnp.zeros(points.shape[:1], jnp.int32)
+    for bit in range(MORTON_BITS):
+        for axis in range(3):
+            key = key | (((q[:, axis] >> bit) & 1) << (3 * bit + axis))
+    key = jnp.where(mask, key, jnp.iinfo(jnp.int32).max)
+    return jnp.argsort(key, stable=True).astype(jnp.int32)
+
+
+def blocked_farthest_point_sampling(
+    points: jax.Array, num_samples: int, mask: jax.Array | None = None, blocks: int = 8
+) -> jax.Array:
+    """Parallel farthest point sampling: FPS inside ``blocks`` compact blocks at once.
+
+    The valid points are ordered along a Z-order curve (:func:`morton_order`) and cut into
+    ``blocks`` runs of (nearly) equal count; each run gets ``num_samples / blocks`` samples by the
+    exact FPS of :func:`smdjax.geometry.farthest_point_sampling`, all runs side by side
+    (``vmap``). The loop is ``blocks`` times shorter than FPS over the whole cloud, which is what
+    makes it fast on a GPU (the sequential loop, not arithmetic, bounds FPS there). Samples are
+    spread as evenly as FPS's up to the block borders (a sample near a border may lie close to
+    one of the next block's); padding is never selected.
 
     Args:
-      points: ``(N, 3)``; num_samples: static count; start_index: first sample (must be valid);
-      mask: optional ``(N,)`` bool, ``False`` entries are never selected.
+      points: ``(N, 3)``; num_samples: static, a multiple of ``blocks``; mask: optional ``(N,)``;
+      blocks: static number of blocks (1: plain FPS from the first valid point).
+
+    Returns:
+      ``(num_samples,)`` int32 indices, block by block.
     """
     n = points.shape[0]
     valid = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask, bool)
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    start = jnp.asarray(start_index, jnp.int32)
-    neg_inf = jnp.asarray(-jnp.inf, points.dtype)
-
-    def body(carry, _):
-        min_sq, last = carry
-        d = (x - last[0]) ** 2 + (y - last[1]) ** 2 + (z - last[2]) ** 2
-        min_sq = jnp.minimum(min_sq, d)
-        j = jnp.argmax(jnp.where(valid, min_sq, neg_inf)).astype(jnp.int32)
-        return (min_sq, points[j]), j
-
-    init = (jnp.full((n,), jnp.inf, points.dtype), points[start])
-    _, rest = jax.lax.scan(body, init, None, length=num_samples - 1)
-    return jnp.concatenate([start[None], rest]).astype(jnp.int32)
+    if num_samples % blocks:
+        raise ValueError(f"blocked FPS: num_samples {num_samples} is not a multiple of blocks {blocks}")
+    if blocks == 1:
+        return farthest_point_sampling(points, num_samples, jnp.argmax(valid).astype(jnp.int32), valid)
+    order = morton_order(points, valid)
+    count = jnp.maximum(jnp.sum(valid), 1)
+    length = -(-n // blocks)
+    b = jnp.arange(blocks)[:, None]
+    start = b * count // blocks
+    stop = (b + 1) * count // blocks
+    pos = start + jnp.arange(length)[None, :]
+    in_block = pos < jnp.maximum(stop, start + 1)
+    idx = order[jnp.clip(pos, 0, n - 1)]  # (blocks, length) indices into points
+    per_block = num_samples // blocks
+    local = jax.vmap(lambda p, m: farthest_point_sampling(p, per_block, 0, m))(points[idx], in_block)
+    return jnp.take_along_axis(idx, local, axis=1).reshape(-1).astype(jnp.int32)
 
 
 @jax.custom_vjp
@@ -81,15 +126,65 @@ def _take_rows_bwd(res, g):
 take_rows.defvjp(_take_rows_fwd, _take_rows_bwd)
 
 
-def sample_centers(points: jax.Array, num_samples: int, mask: jax.Array | None = None) -> jax.Array:
-    """FPS indices ``(num_samples,)`` int32 into ``points (N, 3)``, starting at the first valid point.
+def sample_centers(
+    points: jax.Array, num_samples: int, mask: jax.Array | None = None, sampler: str = "fps", blocks: int = 8
+) -> jax.Array:
+    """Centre indices ``(num_samples,)`` int32 into ``points (N, 3)``.
 
-    Padding (``mask`` False) is never selected; with fewer valid points than ``num_samples`` the
-    tail repeats chosen indices.
+    ``sampler``: ``"fps"`` (exact FPS from the first valid point) or ``"blocked"``
+    (:func:`blocked_farthest_point_sampling` with ``min(blocks, num_samples // 8)`` blocks, at
+    least 1). Padding (``mask`` False) is never selected; with fewer valid points than
+    ``num_samples`` the tail repeats chosen indices.
     """
     valid = jnp.ones(points.shape[:1], bool) if mask is None else jnp.asarray(mask, bool)
+    if sampler == "blocked":
+        return blocked_farthest_point_sampling(points, num_samples, valid, max(1, min(blocks, num_samples // 8)))
+    if sampler != "fps":
+        raise ValueError(f"sampler must be 'fps' or 'blocked', got {sampler!r}")
     start = jnp.argmax(valid).astype(jnp.int32)
     return farthest_point_sampling(points, num_samples, start_index=start, mask=valid)
+
+
+#: Power iterations of :func:`group_normals`.
+NORMAL_ITERATIONS = 40
+
+
+def group_normals(rel: jax.Array, valid: jax.Array, view_dir: jax.Array) -> jax.Array:
+    """Unit surface normals ``(M, 3)`` of point groups, oriented towards the viewer.
+
+    Args:
+      rel: ``(M, k, 3)`` neighbour offsets from each group's centre; valid: ``(M, k)`` bool;
+      view_dir: ``(M, 3)`` unit direction from each centre towards the camera(s).
+
+    Returns:
+      The direction of least variance of each group (the covariance's smallest eigenvector),
+      signed so that ``n . view_dir >= 0`` (a depth camera sees only surfaces facing it). Found by
+      power iteration on ``trace(C) I - C`` started from ``view_dir``: elementwise arithmetic only,
+      so the result does not depend on the batch (a batched ``eigh`` did, by its LAPACK path).
+    """
+    w = valid.astype(rel.dtype)[..., None]
+    cnt = jnp.maximum(jnp.sum(w, axis=1), 1.0)
+    mean = jnp.sum(rel * w, axis=1) / cnt
+    x = (rel - mean[:, None, :]) * w
+    cov = jax.lax.stop_gradient(jnp.einsum("mki,mkj->mij", x, x) / cnt[..., None])
+    a = jnp.trace(cov, axis1=1, axis2=2)[:, None, None] * jnp.eye(3, dtype=rel.dtype) - cov
+    n = view_dir
+    for _ in range(NORMAL_ITERATIONS):
+        n = jnp.einsum("mij,mj->mi", a, n)
+        n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    sign = jnp.where(jnp.sum(n * view_dir, axis=-1, keepdims=True) < 0, -1.0, 1.0)
+    return n * sign
+
+
+def view_directions(points: jax.Array, viewpoints: jax.Array | None) -> jax.Array:
+    """Unit directions ``(M, 3)`` from ``points (M, 3)`` towards the mean of the unit directions to
+    ``viewpoints (C, 3)`` (same frame); ``None``: straight up (+z, cameras above a table)."""
+    if viewpoints is None:
+        return jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], points.dtype), points.shape)
+    d = viewpoints[None, :, :] - points[:, None, :]
+    d = d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+    d = jnp.sum(d, axis=1)
+    return d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
 
 
 def ball_query(

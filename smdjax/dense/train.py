@@ -152,9 +152,9 @@ class TripletSampler:
         return out
 
     def batch(self, batch_size: int) -> dict:
-        """``{key: (3, B, ...)}`` arrays for :data:`BATCH_KEYS`."""
+        """``{key: (3, B, ...)}`` arrays for :data:`BATCH_KEYS` (and ``viewpoints`` when the split has them)."""
         idx = self.indices(batch_size)
-        return {k: self.split[k][idx] for k in BATCH_KEYS}
+        return {k: self.split[k][idx] for k in (*BATCH_KEYS, "viewpoints") if k in self.split}
 
 
 # --------------------------------------------------------------------------------------------
@@ -187,11 +187,17 @@ def _uv(template: jax.Array, cfg: LossConfig) -> jax.Array:
     return template[..., :2] if cfg.layer_aware else template
 
 
-def rotate_clouds(points: jax.Array, mask: jax.Array, rotations: jax.Array) -> jax.Array:
-    """Rotate each cloud ``(B, N, 3)`` about its masked centroid by ``rotations (B, 3, 3)``."""
+def rotate_clouds(points: jax.Array, mask: jax.Array, rotations: jax.Array, viewpoints=None):
+    """Rotate each cloud ``(B, N, 3)`` about its masked centroid by ``rotations (B, 3, 3)``.
+
+    With ``viewpoints (B, C, 3)`` (camera centres) returns ``(points, viewpoints)``, both rotated.
+    """
     w = mask[..., None].astype(points.dtype)
     c = jnp.sum(points * w, axis=1, keepdims=True) / jnp.maximum(jnp.sum(w, axis=1, keepdims=True), 1.0)
-    return (jnp.einsum("bij,bnj->bni", rotations, points - c) + c) * w
+    out = (jnp.einsum("bij,bnj->bni", rotations, points - c) + c) * w
+    if viewpoints is None:
+        return out
+    return out, jnp.einsum("bij,bnj->bni", rotations, viewpoints - c) + c
 
 
 def template_match(ta, ma, tb, mb, tol):
@@ -248,8 +254,13 @@ def triplet_loss(model: PointNet2, batch: dict, key: jax.Array, cfg: LossConfig,
     k_rot, k_pair = jax.random.split(key)
     pts = batch["points"].reshape(three * b, n, 3)
     mask = batch["mask"].reshape(three * b, n)
-    pts = rotate_clouds(pts, mask, augment_rotations(k_rot, three * b, planar, cfg))
-    emb = model(pts, mask).reshape(three, b, n, -1)
+    rot = augment_rotations(k_rot, three * b, planar, cfg)
+    views = batch.get("viewpoints")
+    if views is None:
+        pts = rotate_clouds(pts, mask, rot)
+    else:
+        pts, views = rotate_clouds(pts, mask, rot, views.reshape(three * b, -1, 3))
+    emb = model(pts, mask, views).reshape(three, b, n, -1)
     keys = jax.random.split(k_pair, 2 * b).reshape(2, b)
     t, m = batch["template"], batch["mask"]
     l_cd, l_c2f = jax.vmap(lambda ea, eb, ta, ma, tb, mb, k: pair_losses(ea, eb, ta, ma, tb, mb, k, cfg, with_c2f))(
@@ -276,9 +287,14 @@ def distill_batch_loss(
 ):
     """L_distill on a batch ``{points (B, N, 3), mask (B, N)}`` rotated about z."""
     pts, mask = batch["points"], batch["mask"]
-    pts = rotate_clouds(pts, mask, augment_rotations(key, pts.shape[0], True, cfg))
-    target = jax.lax.stop_gradient(teacher(pts, mask))
-    loss = losses.distill_loss(student(pts, mask), target, mask)
+    rot = augment_rotations(key, pts.shape[0], True, cfg)
+    views = batch.get("viewpoints")
+    if views is None:
+        pts = rotate_clouds(pts, mask, rot)
+    else:
+        pts, views = rotate_clouds(pts, mask, rot, views)
+    target = jax.lax.stop_gradient(teacher(pts, mask, views))
+    loss = losses.distill_loss(student(pts, mask, views), target, mask)
     return loss, {"distill": loss}
 
 
@@ -481,7 +497,8 @@ def train_distill(
 ) -> PointNet2:
     """Stage 2: the 3D student regresses the teacher's features on flat and mild states."""
     student = make_network(cfg.student_network, seed=cfg.seed + 1)
-    pool = {k: np.concatenate([dataset["flat"][k], dataset["mild"][k]]) for k in ("points", "mask")}
+    keys = [k for k in ("points", "mask", "viewpoints") if k in dataset["flat"]]
+    pool = {k: np.concatenate([dataset["flat"][k], dataset["mild"][k]]) for k in keys}
     rng = np.random.default_rng(cfg.seed + 2)
     t_graph, t_params = nnx.split(teacher)
 

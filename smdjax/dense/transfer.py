@@ -85,6 +85,7 @@ def transfer_particles(
     target_visible=None,
     threshold: float = LOW_CONFIDENCE_THRESHOLD,
     cycle_tol: float = CYCLE_TOLERANCE,
+    camera_centres=None,
 ) -> TransferResult:
     """Transfer keypoints from the demonstration object to the particles of a novel object.
 
@@ -102,6 +103,7 @@ def transfer_particles(
         on the seen surface, and a flat two-layer object (a bag) has a hidden particle under every
         seen one, millimetres away, so plain nearest-particle snapping picks a layer at random.
       threshold, cycle_tol: low-confidence criteria (:func:`smdjax.dense.transfer_keypoints`).
+      camera_centres: optional ``(C, 3)`` [m] camera centres (world frame) for the model's normals.
 
     Returns:
       :class:`TransferResult`.
@@ -117,7 +119,9 @@ def transfer_particles(
             raise TransferError(f"dense transfer: the {name} has non-finite values")
     if q.shape[0] == 0:
         raise TransferError("dense transfer: the novel object has no particles")
-    match = transfer_keypoints(model, source_cloud, kps, target_cloud, threshold, cycle_tol, warn=False)
+    match = transfer_keypoints(
+        model, source_cloud, kps, target_cloud, threshold, cycle_tol, warn=False, camera_centres=camera_centres
+    )
     d2 = ((match.positions[:, None, :] - q[None]) ** 2).sum(-1)
     if source_visible is not None and target_visible is not None:
         src_vis = np.asarray(source_visible, bool).reshape(-1)

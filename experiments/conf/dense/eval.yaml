@@ -1,16 +1,13 @@
-# Dense-model evaluation (smdjax.dense.evaluate.evaluate_run): xyz baseline, teacher, distilled,
-# fine-tuned, on held-out deformations of seen objects and on held-out objects.
-#   python experiments/eval_dense.py --config-name eval
-# run_dir holds teacher/model, distill/model, finetune/model written by train_dense.py (or by
-# experiments/dense_gpu_job.py --workdir); the data config is read from the fine-tuned model's
-# metadata, so the test splits match training (level "task" for the committed recipe).
-# checkpoint: also evaluate this exported model as "committed" (null: skip; "default": packaged one).
-# levels: also evaluate on the same objects' test splits regenerated at these levels ("full":
-# free 3D deformations in random poses, seen by random cameras).
-run_dir: ${oc.env:HOME}/.cache/smdjax/dense/runs/task_cpu
+# Keypoint transfer to held-out shapes (smdjax.dense.keypoint_eval.run; docs/dense.md "Results"):
+#   python experiments/eval_dense.py
+# checkpoint: "default" (the committed one) or a checkpoint folder. The demonstration instance
+# (demo_seed, at rest) is transferred to the held-out instances `seeds` in their committed simulated
+# states (smdjax/dense/eval_states/); max_states: states per instance, evenly spread over the kinds
+# (6 keeps the run to a few minutes on a 2-core CPU; null: all 16).
 checkpoint: default
-output: ${run_dir}/eval.json
-max_pairs: null
+tasks: [racket, peanuts, hanger, book]
+demo_seed: 0
+seeds: [10000, 10001, 10002]
+max_states: 6
+output: outputs/dense_eval.json
 progress: true
-speed: true            # also time embed() of a 4096-point cloud (see docs/dense.md "Speed")
-levels: [full]

@@ -1,0 +1,53 @@
+"""Fit the keypoint-confidence calibration of a dense checkpoint on development seeds and store it.
+
+    python experiments/dense_calibrate.py --checkpoint smdjax/dense/checkpoints/default --seeds 500 501
+
+Transfers each task's demonstration skeleton (seed 0) to the development instances ``--seeds``
+(< 1000, never the held-out ones) in their simulated states (smdjax.dense.sim_states, simulated
+and cached if missing), fits :func:`smdjax.dense.calibration.fit_calibration` to "within 5% of
+the diagonal", writes it into the checkpoint's model.json (``metadata.calibration``) and prints
+the reliability table on the fit data.
+"""
+
+import argparse
+import json
+
+import numpy as np
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--seeds", nargs="+", type=int, default=[500, 501])
+    p.add_argument("--dry-run", action="store_true", help="fit and print, do not write model.json")
+    a = p.parse_args()
+    if any(s >= 1000 for s in a.seeds):
+        raise SystemExit("calibration seeds must be development seeds (< 1000)")
+    from smdjax.dense import calibration as cal_lib
+    from smdjax.dense import keypoint_eval as K
+    from smdjax.dense import sim_states
+    from smdjax.dense.checkpoint import load_model, update_metadata
+
+    model = load_model(a.checkpoint)
+    model.calibration = None
+    cfg = K.KeypointEvalConfig(seeds=tuple(a.seeds), states_dir=str(sim_states.default_cache_dir()))
+    res = K.evaluate_keypoints(model, cfg)
+    d = {k: np.concatenate([r["deformable"][k] for r in res.values()]) for k in ("score", "cycle", "spread", "hidden")}
+    ok = np.concatenate([r["deformable"]["model"] <= 0.05 * r["deformable"]["diag"] for r in res.values()])
+    x = cal_lib.features(d["score"], d["cycle"], d["spread"], d["hidden"], 1.0)
+    cal = cal_lib.fit_calibration(x, ok)
+    p_fit = 1.0 / (1.0 + np.exp(-(cal.bias + x @ np.asarray(cal.weights))))
+    print(K.format_reliability(cal_lib.reliability_table(p_fit, ok), cal.threshold))
+    record = {
+        **cal.to_dict(),
+        "fit_seeds": a.seeds,
+        "fit_keypoints": int(ok.size),
+        "fit_share_correct": float(ok.mean()),
+    }
+    print(json.dumps(record, indent=2))
+    if not a.dry_run:
+        update_metadata(a.checkpoint, calibration=record)
+
+
+if __name__ == "__main__":
+    main()

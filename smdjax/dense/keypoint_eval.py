@@ -1,0 +1,320 @@
+"""Keypoint transfer to held-out shapes in simulated deformed states: the dense model's main figure.
+
+For each task family (racket bag, peanuts bag, shirt, backpack) the demonstration object (task
+seed ``demo_seed``, at rest) is seen by the task cameras, and its deformable skeleton K_d (and its
+tool's keypoints K_r) are transferred to held-out instances (seeds >= 10000) in states simulated
+by the project's simulator (:mod:`smdjax.dense.sim_states`: pinch-drag, drop, lifted by robot A's
+grasp, the tool pushed inside), each seen by the same cameras with the tool and loose particles
+in the way. Errors are distances [m] to the simulated truth (the skeleton particles; for the
+tool, the same mesh vertices: every tool of a family has the same mesh topology), counted within
+2.5 / 5 / 10% of the target's bounding-box diagonal.
+
+Methods: ``model`` (:func:`smdjax.dense.transfer_keypoints`) and ``xyz`` (the same placement with
+matches by nearest neighbour after centring and scaling both clouds into the unit ball); for the
+tool, the per-axis scaled registration (:func:`smdjax.dense.rigid.transfer_rigid_keypoints`)
+against ``xyz`` (the keypoint kept at the same body-frame coordinates: the new tool taken for the
+demonstration's).
+
+The held-out states ship with the package (``smdjax/dense/eval_states/``, ~1 MB, see
+:func:`write_eval_states`), so the default evaluation needs no simulation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from smdjax import observe as obs_lib
+from smdjax.dense import sim_states
+
+FRACTIONS = (0.025, 0.05, 0.10)
+#: Committed held-out states (one ``.npz`` per task and seed plus ``manifest.json``).
+EVAL_STATES_DIR = Path(__file__).resolve().parent / "eval_states"
+#: Number of tool keypoints (FPS of the demonstration tool's mesh vertices).
+RIGID_KEYPOINTS = 40
+TOOL_NAME = {"racket": "racket", "peanuts": "scoop", "hanger": "hanger", "book": "book"}
+
+
+@dataclasses.dataclass(frozen=True)
+class KeypointEvalConfig:
+    """Attributes: tasks; demo_seed (the demonstration instance, at rest); seeds (held-out
+    instances); states_dir (cached states, default the committed ones); max_states (per instance,
+    evenly spaced over the kinds; None: all); observation_seed."""
+
+    tasks: tuple[str, ...] = sim_states.TASKS
+    demo_seed: int = 0
+    seeds: tuple[int, ...] = (10000, 10001, 10002)
+    states_dir: str | None = None
+    max_states: int | None = None
+    observation_seed: int = 0
+
+
+def write_eval_states(tasks, seeds, directory: Path = EVAL_STATES_DIR, cache_dir=None) -> Path:
+    """Copy the simulated states of ``seeds`` (simulating the missing ones) into ``directory``
+    with a manifest of SHA-256 checksums."""
+    states = sim_states.ensure_states(tasks, seeds, cache_dir=cache_dir)
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    files = {}
+    for (task, seed), st in states.items():
+        name = f"{task}-{seed}.npz"
+        np.savez_compressed(directory / name, **{k: st[k] for k in ("q", "rigid_pose", "kind", "frame")})
+        files[name] = hashlib.sha256((directory / name).read_bytes()).hexdigest()
+    manifest = {"version": sim_states.STATES_VERSION, "config": dataclasses.asdict(sim_states.SimStatesConfig())}
+    (directory / "manifest.json").write_text(json.dumps({**manifest, "files": files}, indent=2, sort_keys=True))
+    return directory
+
+
+def load_eval_states(task: str, seed: int, directory: Path | None = None, verify_only: bool = False) -> dict:
+    """One instance's held-out states, checksum-verified (``ValueError`` naming the file otherwise).
+
+    ``directory``: ``None`` (the committed states), a folder with a ``manifest.json`` (checked the
+    same way; ``verify_only`` never simulates), or a :mod:`smdjax.dense.sim_states` cache folder
+    (missing states are simulated).
+    """
+    if directory is None or verify_only or (Path(directory) / "manifest.json").is_file():
+        directory = EVAL_STATES_DIR if directory is None else Path(directory)
+        manifest = json.loads((directory / "manifest.json").read_text())
+        name = f"{task}-{seed}.npz"
+        if name not in manifest["files"]:
+            raise ValueError(f"no committed held-out states for {task} seed {seed} in {directory}")
+        if hashlib.sha256((directory / name).read_bytes()).hexdigest() != manifest["files"][name]:
+            raise ValueError(f"{directory / name} is corrupt (checksum differs from manifest.json)")
+        return sim_states.load_states(directory / name)
+    return sim_states.ensure_states([task], [seed], cache_dir=directory, progress=False)[(task, seed)]
+
+
+def _body_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """World points ``(N, 3)`` expressed in the body frame of ``pose (7,)`` ``[p, q_xyzw]``."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(pose[3:]).inv().apply(points - pose[:3])
+
+
+def observe_scene(instance, q, rigid_pose, cameras, rng) -> np.ndarray:
+    """The deformable's observed cloud ``(N, 3)`` [m] of one state (tool and loose particles in the way)."""
+    meshes = obs_lib.scene_meshes(instance.scene, q, rigid_pose)
+    ob = obs_lib.observe(cameras, meshes, rng=rng)
+    return ob.object_cloud(obs_lib.DEFORMABLE_ID).points.astype(np.float32)
+
+
+#: Where the robot shows its tool to the cameras [m] (above the table, in view), and the yaws
+#: [deg] of the views accumulated in the tool's body frame.
+TOOL_VIEW_POSITION = (0.0, 0.0, 0.3)
+TOOL_VIEW_YAWS = (0.0, 180.0)
+
+
+def observe_tool(instance, cameras, rng) -> np.ndarray:
+    """The tool's observed points ``(M, 3)`` in its body frame, accumulated over the robot showing
+    it to the cameras at :data:`TOOL_VIEW_POSITION` in its start orientation turned by each of
+    :data:`TOOL_VIEW_YAWS` (the robot knows the poses it holds the tool at)."""
+    from scipy.spatial.transform import Rotation
+
+    start = Rotation.from_quat(np.asarray(instance.rigid_initial_pose, np.float64)[3:])
+    clouds = []
+    for yaw in TOOL_VIEW_YAWS:
+        rot = Rotation.from_euler("z", yaw, degrees=True) * start
+        pose = np.concatenate([TOOL_VIEW_POSITION, rot.as_quat()])
+        ob = obs_lib.observe(cameras, [obs_lib.rigid_mesh(instance.scene, pose)], rng=rng)
+        clouds.append(_body_frame(ob.points, pose))
+    return np.concatenate(clouds).astype(np.float32)
+
+
+def _fps_rows(points: np.ndarray, count: int) -> np.ndarray:
+    import jax.numpy as jnp
+
+    from smdjax.geometry import farthest_point_sampling
+
+    count = min(count, points.shape[0])
+    return np.asarray(farthest_point_sampling(jnp.asarray(points, jnp.float32), count))
+
+
+def xyz_matches(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Nearest target point of every source point after centring and scaling both into the unit ball."""
+
+    def norm(x):
+        c = x.mean(0)
+        return (x - c) / max(float(np.linalg.norm(x - c, axis=1).max()), 1e-9)
+
+    a, b = norm(source), norm(target)
+    d2 = np.sum(a * a, 1)[:, None] + np.sum(b * b, 1)[None, :] - 2 * a @ b.T
+    return np.argmin(d2, axis=1)
+
+
+def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), progress: bool = True) -> dict:
+    """Per task: errors and diagonals of every transferred keypoint, both methods, both sides.
+
+    Returns ``{task: {"deformable": {"model": err, "xyz": err, "diag": d, "confidence": c,
+    "score", "cycle", "spread", "hidden"}, "rigid": {"registration": err, "xyz": err, "diag": d,
+    "confidence": c}, "states": n}}`` (arrays over all keypoints of all states).
+    """
+    from smdjax.dense.matching import SUPPORT_FRACTION, displacement_positions, embed_batch, transfer_keypoints
+    from smdjax.dense.rigid import transfer_rigid_keypoints
+    from smdjax.tasks import get_task
+
+    cameras = obs_lib.default_cameras()
+    centres = np.asarray([c.position for c in cameras], np.float32)
+    out = {}
+    for task in cfg.tasks:
+        rng = np.random.default_rng([cfg.observation_seed, sim_states.TASKS.index(task)])
+        demo = get_task(task).build({}, cfg.demo_seed)
+        dq = demo.scene.initial_positions()
+        src_cloud = observe_scene(demo, dq, np.asarray(demo.rigid_initial_pose), cameras, rng)
+        src_tool = observe_tool(demo, cameras, rng)
+        src_kp = dq[np.asarray(demo.deformable_skeleton)]
+        rigid_ids = _fps_rows(np.asarray(demo.scene.rigid.mesh_vertices), RIGID_KEYPOINTS)
+        src_rkp = np.asarray(demo.scene.rigid.mesh_vertices)[rigid_ids]
+        acc: dict = {"deformable": {}, "rigid": {}}
+
+        def add(side, acc=acc, **kw):
+            for k, v in kw.items():
+                acc[side].setdefault(k, []).append(np.asarray(v, np.float64).reshape(-1))
+
+        count = 0
+        for seed in tqdm(cfg.seeds, desc=f"keypoint eval {task}", disable=not progress, leave=False):
+            inst = get_task(task).build({}, int(seed))
+            states = load_eval_states(task, int(seed), None if cfg.states_dir is None else Path(cfg.states_dir))
+            n_cloth = inst.scene.cloth.num_particles
+            tool = observe_tool(inst, cameras, rng)
+            rv = np.asarray(inst.scene.rigid.mesh_vertices, np.float64)[rigid_ids]
+            rdiag = float(np.linalg.norm(np.ptp(np.asarray(inst.scene.rigid.mesh_vertices), axis=0)))
+            rt = transfer_rigid_keypoints(src_tool, src_rkp, tool)
+            add("rigid", registration=np.linalg.norm(rt.positions - rv, axis=1),
+                xyz=np.linalg.norm(src_rkp - rv, axis=1),
+                diag=np.full(rv.shape[0], rdiag), confidence=rt.confidence)  # fmt: skip
+            for i in _state_subset(states["q"].shape[0], cfg.max_states):
+                q, pose = states["q"][i], states["rigid_pose"][i]
+                cloud = observe_scene(inst, q, pose, cameras, rng)
+                truth = q[np.asarray(inst.deformable_skeleton)]
+                diag = float(np.linalg.norm(np.ptp(q[:n_cloth], axis=0)))
+                emb = embed_batch(model, [src_cloud, cloud], camera_centres=centres)
+                res = transfer_keypoints(model, src_cloud, src_kp, cloud, warn=False, camera_centres=centres,
+                                         embeddings=emb)  # fmt: skip
+                ones = np.ones(src_cloud.shape[0])
+                base, _ = displacement_positions(src_cloud, src_kp, xyz_matches(src_cloud, cloud), ones, cloud,
+                                                 SUPPORT_FRACTION * _diag(src_cloud))  # fmt: skip
+                hidden = np.linalg.norm(src_kp[:, None] - src_cloud[None], axis=-1).min(1) > 0.015
+                add("deformable", model=np.linalg.norm(res.positions - truth, axis=1),
+                    xyz=np.linalg.norm(base - truth, axis=1), diag=np.full(truth.shape[0], diag),
+                    confidence=res.confidence, score=res.score, cycle=res.cycle_error / _diag(src_cloud),
+                    spread=res.spread / _diag(src_cloud), hidden=hidden)  # fmt: skip
+                count += 1
+        out[task] = {side: {k: np.concatenate(v) for k, v in d.items()} for side, d in acc.items()}
+        out[task]["states"] = count
+    return out
+
+
+def _state_subset(count: int, limit: int | None) -> np.ndarray:
+    """``limit`` evenly spaced state indices out of ``count`` (all when ``None``): every kind is kept."""
+    if limit is None or limit >= count:
+        return np.arange(count)
+    return np.unique(np.round(np.linspace(0, count - 1, limit)).astype(int))
+
+
+def _diag(points):
+    return float(np.linalg.norm(np.ptp(points, axis=0)))
+
+
+def within(err: np.ndarray, diag: np.ndarray, fraction: float) -> float:
+    return float(np.mean(err <= fraction * diag)) if err.size else float("nan")
+
+
+def summary(results: dict) -> dict:
+    """``{task: {"family", "deformable": {method: [w2.5, w5, w10]}, "rigid": {...}, "keypoints"}}``."""
+    out = {}
+    for task, r in results.items():
+        row = {"family": sim_states.TASK_FAMILY[task], "tool": TOOL_NAME[task], "states": r["states"]}
+        for side, methods in (("deformable", ("model", "xyz")), ("rigid", ("registration", "xyz"))):
+            d = r[side]
+            row[side] = {m: [within(d[m], d["diag"], f) for f in FRACTIONS] for m in methods if m in d}
+            row[f"{side}_keypoints"] = int(d["diag"].size) if "diag" in d else 0
+        out[task] = row
+    return out
+
+
+def format_table(summ: dict) -> str:
+    """Markdown table of :func:`summary` (shares within 2.5 / 5 / 10% of the diagonal)."""
+    lines = [
+        "| family (task) | states | skeleton keypoints | dense model 2.5 / 5 / 10% | xyz baseline 2.5 / 5 / 10% "
+        "| tool keypoints | scaled registration 2.5 / 5 / 10% | same body coordinates 2.5 / 5 / 10% |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+    def f(v):
+        return " / ".join(f"{x:.2f}" for x in v) if v else "-"
+
+    for task, r in summ.items():
+        d, g = r["deformable"], r["rigid"]
+        lines.append(
+            f"| {r['family']} ({task}) | {r['states']} | {r['deformable_keypoints']} | {f(d.get('model'))} | "
+            f"{f(d.get('xyz'))} | {r['rigid_keypoints']} | {f(g.get('registration'))} | {f(g.get('xyz'))} |"
+        )
+    return "\n".join(lines)
+
+
+def worst_family_line(summ: dict) -> str:
+    """``worst family within 5% of the diagonal: 0.NN (<family>)`` over the deformable families."""
+    task = min(summ, key=lambda t: summ[t]["deformable"]["model"][1])
+    return (
+        f"worst family within 5% of the diagonal: {summ[task]['deformable']['model'][1]:.2f} ({summ[task]['family']})"
+    )
+
+
+def reliability(results: dict) -> list[dict]:
+    """Precision per confidence bin of the deformable keypoints of all families (within 5%)."""
+    from smdjax.dense.calibration import reliability_table
+
+    conf = np.concatenate([r["deformable"]["confidence"] for r in results.values()])
+    ok = np.concatenate([r["deformable"]["model"] <= 0.05 * r["deformable"]["diag"] for r in results.values()])
+    return reliability_table(conf, ok)
+
+
+def format_reliability(rows: list[dict], threshold: float | None) -> str:
+    lines = ["| confidence | keypoints | precision (within 5% of the diagonal) |", "|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['bin'][0]:.1f}-{r['bin'][1]:.1f} | {r['count']} | "
+                     + ("-" if r["count"] == 0 else f"{r['precision']:.2f}") + " |")  # fmt: skip
+    if threshold is not None:
+        lines.append(f"anchor threshold (calibration): confidence >= {threshold:.2f}")
+    return "\n".join(lines)
+
+
+def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000, 10001, 10002),
+        max_states=None, output=None, progress=True) -> dict:  # fmt: skip
+    """Entry point of ``experiments/eval_dense.py``: evaluate, print the tables, write JSON.
+
+    The last printed line is :func:`worst_family_line`.
+    """
+    from smdjax.dense.checkpoint import load_model
+
+    model = load_model(None if checkpoint in (None, "default") else checkpoint)
+    cfg = KeypointEvalConfig(tuple(tasks), int(demo_seed), tuple(int(s) for s in seeds), None, max_states)
+    results = evaluate_keypoints(model, cfg, progress)
+    summ = summary(results)
+    rel = reliability(results)
+    cal = getattr(model, "calibration", None)
+    threshold = None if cal is None else cal.threshold
+    anchors = {}
+    if cal is not None:
+        conf = np.concatenate([r["deformable"]["confidence"] for r in results.values()])
+        ok = np.concatenate([r["deformable"]["model"] <= 0.05 * r["deformable"]["diag"] for r in results.values()])
+        sel = conf >= threshold
+        anchors = {"share_above_threshold": float(sel.mean()), "precision_above_threshold": float(ok[sel].mean())}
+    record = {"checkpoint": str(checkpoint), "config": dataclasses.asdict(cfg), "summary": summ,
+              "reliability": rel, "anchor_threshold": threshold, "anchors": anchors}  # fmt: skip
+    if output:
+        Path(output).parent.mkdir(parents=True, exist_ok=True)
+        Path(output).write_text(json.dumps(record, indent=2))
+    print(format_table(summ))
+    print()
+    print(format_reliability(rel, threshold))
+    if anchors:
+        print(f"above the threshold: {anchors['share_above_threshold']:.0%} of the keypoints, precision "
+              f"{anchors['precision_above_threshold']:.2f}")  # fmt: skip
+    print(worst_family_line(summ))
+    return record
