@@ -35,6 +35,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from . import geometry_np
+
 BACKGROUND_ID = 0
 RIGID_ID = 1
 DEFORMABLE_ID = 2
@@ -336,6 +338,7 @@ def render(
     meshes: Sequence[SceneMesh],
     rng: np.random.Generator | None = None,
     noise: bool = True,
+    hits: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> DepthRender:
     """Ray-cast ``camera`` against ``meshes``.
 
@@ -345,6 +348,9 @@ def render(
       rng: random generator for depth noise (required when ``noise`` and the camera's
         ``depth_noise_std > 0``).
       noise: apply the camera's Gaussian depth noise.
+      hits: the ray cast already done elsewhere (e.g. on the simulator's device,
+        :mod:`smdjax.sim.newton_camera`), in the form of ``_ray_cast`` over the meshes' faces in
+        order: ``(t (H*W,) [m], inf on a miss; triangle (H*W,), -1 on a miss; barycentric (H*W, 3))``.
 
     Returns:
       A :class:`DepthRender`.
@@ -366,7 +372,7 @@ def render(
     else:
         triangles = np.zeros((0, 3, 3))
         mesh_of = local = np.zeros(0, np.int64)
-    t, tri, bary = _ray_cast(camera, triangles)
+    t, tri, bary = _ray_cast(camera, triangles) if hits is None else hits
     forward = camera.rotation[:, 2]
     depth = t * (dirs @ forward)
     valid = (tri >= 0) & (depth >= camera.near) & (depth <= camera.far)
@@ -615,19 +621,12 @@ def _icosphere(radius: float) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _quat_rotate_np(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate ``v (N, 3)`` by one xyzw quaternion ``q (4,)``."""
-    u, w = q[:3], q[3]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def rigid_mesh(scene, rigid_pose: np.ndarray) -> SceneMesh:
     """The rigid body's camera mesh (:data:`RIGID_ID`, world frame) at ``rigid_pose (7,)``
     ``[px, py, pz, qx, qy, qz, qw]``: its body-frame mesh moved by the pose (the first of :func:`scene_meshes`)."""
     pose = np.asarray(rigid_pose, np.float64)
     rv = np.asarray(scene.rigid.mesh_vertices, np.float64).reshape(-1, 3)
-    return SceneMesh(_quat_rotate_np(pose[3:], rv) + pose[:3], np.asarray(scene.rigid.mesh_faces), RIGID_ID, "rigid")
+    return SceneMesh(geometry_np.transform_points(pose, rv), np.asarray(scene.rigid.mesh_faces), RIGID_ID, "rigid")
 
 
 def scene_meshes(scene, particle_q: np.ndarray, rigid_pose: np.ndarray) -> list[SceneMesh]:

@@ -77,12 +77,12 @@ class TrackerConfig:
         noise: 2 mm depth noise gives ~2.3 mm), the prediction is kept unchanged; 0 always corrects.
       max_points: observed deformable points used per correction (random subset, seeded).
       min_points: fewer observed deformable points than this raise :class:`TrackingError`.
-      dense: what the dense model (:mod:`smdjax.dense`, committed checkpoint) does in the closed
-        loop: ``"off"``; ``"report"`` (default) tracks the C_sparse deformable keypoints from the
-        first observed cloud into each new one and reports its error, without using it (on a worker
-        thread, off the closed loop's path: ``estimate`` returns a ``dense_pending`` future and
-        :meth:`Observer.finish` waits for it); ``"anchor"`` (synchronous) also pulls the belief's
-        keypoint particles towards the confident matches.
+      dense: what the dense model (:mod:`smdjax.dense`) does in the closed loop: ``"anchor"``
+        (default, the paper's tracking with C_dense) matches the C_sparse deformable keypoints from the
+        first observed cloud into each new one and pulls the belief's keypoint particles towards the
+        confident matches; ``"report"`` computes the matches without using them (on a worker thread:
+        ``estimate`` returns a ``dense_pending`` future and :meth:`Observer.finish` waits for it);
+        ``"off"``.
       w_dense: anchor weight of a dense match (times its confidence) in ``"anchor"`` mode.
     """
 
@@ -98,7 +98,7 @@ class TrackerConfig:
     innovation_gate: float = 0.003
     max_points: int = 1024
     min_points: int = 20
-    dense: str = "report"
+    dense: str = "anchor"
     w_dense: float = 1.0
 
 
@@ -176,7 +176,7 @@ def _data_term(q, obs, obs_mask, faces, cfg: TrackerConfig):
 def _energy(
     q, prior, obs, obs_mask, visible, anchors, anchor_targets, anchor_weights, model_arrays, cfg: TrackerConfig
 ):
-    faces, edges, rest = model_arrays
+    faces, edges, rest, edge_mask, particle_mask = model_arrays
     data, d2, samples = _data_term(q, obs, obs_mask, faces, cfg)
     # model -> observation: samples on faces the cameras should see (rendered from the prior) must
     # have an observed point nearby; this is what pins the in-plane position (the outline)
@@ -185,12 +185,14 @@ def _energy(
     s2 = jnp.minimum(jnp.sum((samples - obs[back]) ** 2, axis=-1), cfg.outlier_distance**2)
     sample_visible = jnp.repeat(visible, SAMPLE_BARYCENTRIC.shape[0])
     model_term = jnp.sum(sample_visible * s2) / jnp.maximum(jnp.sum(sample_visible), 1.0)
+    # padded edges and particles (mesh-size buckets, see :func:`correct`) are masked out of the means
     lengths = jnp.linalg.norm(q[edges[:, 0]] - q[edges[:, 1]] + 1e-12, axis=-1)
-    edge = jnp.mean(((lengths - rest) / rest) ** 2)
-    prior_term = jnp.mean(jnp.sum((q - prior) ** 2, axis=-1))
+    num_edges = jnp.sum(edge_mask)
+    edge = jnp.sum(edge_mask * ((lengths - rest) / rest) ** 2) / num_edges
+    prior_term = jnp.sum(particle_mask * jnp.sum((q - prior) ** 2, axis=-1)) / jnp.sum(particle_mask)
     anchor = jnp.sum(anchor_weights * jnp.sum((q[anchors] - anchor_targets) ** 2, axis=-1))
     # edge strain is dimensionless: scale it by a squared length so all terms are in m^2
-    scale2 = jnp.mean(rest) ** 2
+    scale2 = (jnp.sum(edge_mask * rest) / num_edges) ** 2
     total = (
         cfg.w_data * data
         + cfg.w_model * model_term
@@ -223,6 +225,39 @@ def _correct(prior, obs, obs_mask, visible, anchors, anchor_targets, anchor_weig
     (q, _), values = jax.lax.scan(step, (prior, opt.init(prior)), None, length=cfg.iterations)
     final, data = energy(q)
     return q, values[0], final, data
+
+
+#: Particle, face and edge counts of the compiled registration are padded up to multiples of this,
+#: so cloth models of similar sizes (the instances of a sweep) share one compiled program.
+MESH_BUCKET = 64
+
+
+def _bucket(n: int) -> int:
+    return MESH_BUCKET * max(1, -(-int(n) // MESH_BUCKET))
+
+
+def _padded_model(prior_positions: np.ndarray, model: ClothModel, visible: np.ndarray):
+    """The registration's mesh arrays padded to :data:`MESH_BUCKET` multiples: ``(prior (P', 3),
+    visible (F',), (faces (F', 3), edges (E', 2), rest (E',), edge_mask (E',), particle_mask (P',)))``.
+    Padded particles sit at the origin and belong to nothing; padded faces repeat face 0 (their
+    samples duplicate its own) and are invisible; padded edges join particle 0 to itself, masked out."""
+    p, f, e = prior_positions.shape[0], model.faces.shape[0], model.edges.shape[0]
+    prior = np.zeros((_bucket(p), 3), np.float32)
+    prior[:p] = prior_positions
+    faces = np.repeat(np.asarray(model.faces[:1], np.int32), _bucket(f), axis=0)
+    faces[:f] = model.faces
+    vis = np.zeros(_bucket(f), np.float32)
+    vis[:f] = visible
+    edges = np.zeros((_bucket(e), 2), np.int32)
+    edges[:e] = model.edges
+    rest = np.ones(_bucket(e), np.float32)
+    rest[:e] = model.rest_lengths
+    edge_mask = np.zeros(_bucket(e), np.float32)
+    edge_mask[:e] = 1.0
+    particle_mask = np.zeros(_bucket(p), np.float32)
+    particle_mask[:p] = 1.0
+    arrays = tuple(jnp.asarray(a) for a in (faces, edges, rest, edge_mask, particle_mask))
+    return jnp.asarray(prior), jnp.asarray(vis), arrays
 
 
 def anchor_capacity(num_anchors: int) -> int:
@@ -289,15 +324,20 @@ def correct(
     visible_faces = np.asarray(visible_faces, bool)
     if visible_faces.shape != (model.faces.shape[0],):
         raise ValueError(f"visible_faces must have shape ({model.faces.shape[0]},), got {visible_faces.shape}")
+    # the compiled registration depends on the energy's options only: one program for every caller
+    config = dataclasses.replace(config, dense="off", w_dense=0.0)
+    prior_positions = np.asarray(prior_positions, np.float32)
+    num_particles = prior_positions.shape[0]
+    prior, visible, model_arrays = _padded_model(prior_positions, model, visible_faces)
     args = (
-        jnp.asarray(prior_positions, jnp.float32),
+        prior,
         jnp.asarray(padded),
         jnp.asarray(mask),
-        jnp.asarray(visible_faces, jnp.float32),
+        visible,
         jnp.asarray(padded_anchors),
         jnp.asarray(padded_targets),
         jnp.asarray(padded_weights),
-        (jnp.asarray(model.faces), jnp.asarray(model.edges), jnp.asarray(model.rest_lengths)),
+        model_arrays,
     )
     e0, data_prior = _prior_energy(*args, config)
     prior_distance = float(np.sqrt(max(float(data_prior), 0.0)))
@@ -315,7 +355,7 @@ def correct(
             prediction_accepted=True,
         )
     q, e0, e1, data = _correct(*args, config)
-    q = np.asarray(q)
+    q = np.asarray(q)[:num_particles]
     if not np.all(np.isfinite(q)):
         raise TrackingError("state estimate is not finite (diverged); lower tracker.learning_rate")
     return Correction(
@@ -332,18 +372,27 @@ def correct(
 def visible_faces(cameras, cloth_positions: np.ndarray, faces: np.ndarray, occluders=()) -> np.ndarray:
     """``(F,)`` bool: cloth faces hit by at least one camera pixel when the cloth is at
     ``cloth_positions (P, 3)`` [m], with ``occluders`` (:class:`smdjax.observe.SceneMesh`, for instance
-    the rigid body at the robot's own pose) in front of it."""
+    the rigid body at the robot's own pose) in front of it.
+
+    Only faces whose outward normal faces a camera can be seen by it (back faces are culled): the
+    two layers of a flat bag coincide in the simulator, and the lower layer's faces (normals down)
+    must not count as seen where a ray happens to hit them first."""
     from . import observe
 
-    cloth = observe.SceneMesh(
-        np.asarray(cloth_positions, np.float64), np.asarray(faces), observe.DEFORMABLE_ID, "belief"
-    )
-    meshes = [cloth, *occluders]
+    q = np.asarray(cloth_positions, np.float64)
+    faces = np.asarray(faces)
+    tri = q[faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    centroids = tri.mean(axis=1)
     seen = np.zeros(len(faces), bool)
     for cam in cameras:
-        r = observe.render(dataclasses.replace(cam, depth_noise_std=0.0), meshes)
+        front = np.flatnonzero(np.sum(normals * (np.asarray(cam.position) - centroids), axis=1) > 0.0)
+        if not front.size:
+            continue
+        cloth = observe.SceneMesh(q, faces[front], observe.DEFORMABLE_ID, "belief")
+        r = observe.render(dataclasses.replace(cam, depth_noise_std=0.0), [cloth, *occluders])
         hit = (r.mesh_index == 0) & (r.object_id == observe.DEFORMABLE_ID)
-        seen[np.unique(r.triangle_id[hit])] = True
+        seen[front[np.unique(r.triangle_id[hit])]] = True
     return seen
 
 
@@ -387,20 +436,21 @@ def fit_loose_particles(
 
 @dataclasses.dataclass
 class Observer:
-    """The closed loop's view of one world: cameras + cloth model + seeded noise.
+    """The agent's registration of its belief to percepts: cameras + its cloth model + seeded subsampling.
 
-    ``see(true_q, rigid_pose)`` renders the *simulated world* (the only place ground truth is read:
-    it stands in for the real cameras) and returns segmented clouds; ``estimate(prior_q, clouds,
-    rigid_pose, anchors...)`` turns the belief's prediction ``prior_q (P_total, 3)`` into a corrected
-    belief using those clouds only. Loose pieces (peanuts) are re-fitted as spheres. ``timing``
-    accumulates the wall time of each part (:meth:`timing_report`); call :meth:`finish` at the end of
-    an episode.
+    ``estimate(prior_q, clouds, rigid_pose, anchors...)`` turns the belief's prediction
+    ``prior_q (P_total, 3)`` into a corrected belief using the observed clouds only
+    (``{"deformable": (N, 3), "loose": (M, 3), ...}``, e.g. :attr:`smdjax.interface.Percept.clouds`).
+    Loose pieces (peanuts) are re-fitted as spheres. ``timing`` accumulates the wall time of each
+    part (:meth:`timing_report`); call :meth:`finish` at the end of an episode.
     """
 
     scene: object
     cameras: tuple
     config: TrackerConfig
     seed: int = 0
+    # the C_dense model for ``dense != "off"``: a function returning it (default: the committed checkpoint)
+    dense_model: object = None
 
     def __post_init__(self):
         if self.config.dense not in ("off", "report", "anchor"):
@@ -428,7 +478,7 @@ class Observer:
     def timing_report(self) -> dict:
         """``{part: seconds, ..., "total": seconds, "calls": {part: count}, "background": {part: seconds}}``
         of the observer's work so far. ``total`` is the closed loop's wait for the observer (parts
-        ``render``, ``visibility``, ``registration``, ``dense_load``, ``dense_embed``, ``dense_wait``,
+        ``visibility``, ``registration``, ``dense_load``, ``dense_embed``, ``dense_wait``,
         ``loose_fit``, and the pipeline's ``belief_rollout``); ``background`` is the work of the dense
         report's worker thread, overlapped with the closed loop."""
         fore = {k: v for k, v in self.timing.items() if not k.startswith(BACKGROUND)}
@@ -443,8 +493,8 @@ class Observer:
     def start_dense(self, clouds: dict, keypoint_particles: np.ndarray, belief_q: np.ndarray) -> None:
         """Embed the first observed deformable cloud with the keypoints' belief positions on it.
 
-        Only keypoints on faces the cameras see at that moment can anchor the belief later (a hidden
-        keypoint's embedding is the visible surface's above it)."""
+        Only keypoints on faces the cameras see at that moment, and see again later, anchor the
+        belief (a hidden keypoint's embedding is the visible surface's in front of it)."""
         if self.config.dense == "off":
             return
         self.dense_particles = np.asarray(keypoint_particles, np.int32)
@@ -466,7 +516,7 @@ class Observer:
         from .dense import KeypointTracker, load_model
 
         with self.timed(prefix + "dense_load"):
-            model = load_model()
+            model = self.dense_model() if self.dense_model is not None else load_model()
         with self.timed(prefix + "dense_embed"):
             self.dense_tracker = KeypointTracker(model, points, keypoints)
 
@@ -486,18 +536,6 @@ class Observer:
                 self._dense_worker.shutdown(wait=True)
             self._dense_worker = None
             self._dense_started.result()  # a failure to build the tracker is raised here, with its cause
-
-    def see(self, true_q: np.ndarray, rigid_pose: np.ndarray) -> dict:
-        """Observe the world: ``{"deformable": (N, 3), "loose": (M, 3), "rigid": (K, 3)}`` [m]."""
-        from . import observe
-
-        with self.timed("render"):
-            obs = observe.observe(self.cameras, observe.scene_meshes(self.scene, true_q, rigid_pose), rng=self.rng)
-        return {
-            "deformable": obs.object_cloud(observe.DEFORMABLE_ID).points,
-            "loose": obs.object_cloud(observe.LOOSE_ID).points,
-            "rigid": obs.object_cloud(observe.RIGID_ID).points,
-        }
 
     def estimate(
         self,
@@ -520,9 +558,13 @@ class Observer:
         elif self.dense_tracker is not None:
             dense_info, match = self._dense_report(clouds["deformable"])
             if self.config.dense == "anchor":
-                weights = (
-                    self.config.w_dense * np.clip(match.confidence, 0, 1) * (~match.low_confidence) * self.dense_visible
-                )
+                # only keypoints the cameras see now can be matched by their appearance (a hidden one's
+                # match is the visible surface in front of it)
+                with self.timed("visibility"):
+                    rigid = observe.rigid_mesh(self.scene, rigid_pose)
+                    seen = visible_particles(self.cameras, prior_q[:n_cloth], self.model.faces, occluders=[rigid])
+                visible = self.dense_visible & seen[self.dense_particles]  # seen at the start and now
+                weights = self.config.w_dense * np.clip(match.confidence, 0, 1) * (~match.low_confidence) * visible
                 anchors = np.concatenate([np.zeros(0, np.int32) if anchors is None else anchors, self.dense_particles])
                 anchor_targets = np.concatenate(
                     [np.zeros((0, 3)) if anchor_targets is None else anchor_targets, match.positions]

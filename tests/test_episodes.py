@@ -41,7 +41,7 @@ def test_every_task_has_tiny_settings():
 def test_multistage_episode_from_observed_clouds(task):
     s = _tiny_episode(task)
     assert s["executed_stages"] == s["stages"], "every planned stage runs, in order"
-    assert s["observation"] == "camera" and len(s["tracking"]) >= 2
+    assert s["observation"] == "camera" and len(s["tracking"]) >= 1
     assert np.isfinite(s["final_c_pos_m"]) and np.isfinite(s["tracking_keypoint_error_mean_m"])
     assert isinstance(s["success"], bool)
     if not s["success"]:

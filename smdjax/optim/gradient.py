@@ -23,7 +23,9 @@ world 0 unperturbed) and the objective is their mean (randomised smoothing with 
 numbers). The iterate with the lowest unperturbed loss is returned.
 
 Optimiser: optax ``clip_by_global_norm -> adam`` under ``apply_if_finite`` (a NaN/inf gradient
-skips the update instead of corrupting the iterate; repeated failures raise).
+skips the update instead of corrupting the iterate). A skipped update leaves the iterate, and so
+the next gradient, unchanged: after ``max_nonfinite`` consecutive skips the stage stops and returns
+its best finite iterate with a warning (``apply_if_finite`` would otherwise apply the NaN update).
 """
 
 from __future__ import annotations
@@ -80,6 +82,26 @@ class OptimConfig:
     w_reach: float = 0.01
     arm_base_pose: tuple[float, ...] | None = None
     tcp_in_rigid: tuple[float, ...] = arm.TCP_IN_RIGID
+    # Which optimiser solves an interaction stage (``smdjax.optim.get_optimizer``): "gradient"
+    # (this module), "cem" (sampling over the same waypoint offsets, ``smdjax.optim.sampling``) or
+    # "rekep" (ReKep's solver over the subgoal pose, no physics, ``smdjax.optim.rekep``).
+    method: str = "gradient"
+    # CEM: ``steps`` iterations, population = the rollout's worlds (``restarts``); the elites are
+    # the best ``cem_elite_fraction`` of it; the sampling std starts at ``cem_std_position`` [m] /
+    # ``cem_std_rotation`` [rad] per waypoint offset, never falls below ``cem_min_std``, and each
+    # update keeps ``cem_momentum`` of the old mean and std.
+    cem_elite_fraction: float = 0.2
+    cem_std_position: float = 0.03
+    cem_std_rotation: float = 0.15
+    cem_min_std: float = 0.002
+    cem_momentum: float = 0.2
+    # ReKep: scipy dual_annealing with at most ``rekep_maxfun`` objective calls, its local search
+    # SLSQP with ``rekep_maxiter`` iterations; the subgoal's position is searched in the box around
+    # the current pose and the held deformable keypoints, padded by the rigid keypoints' reach from
+    # the body origin plus ``rekep_position_margin`` [m]; the rotation vector in [-pi, pi]^3.
+    rekep_maxfun: int = 5000
+    rekep_maxiter: int = 200
+    rekep_position_margin: float = 0.05
 
     def __post_init__(self):
         # command-line lists become tuples (the config stays hashable)
@@ -193,7 +215,8 @@ class OptimResult:
       best_world: 0 (the unperturbed world); loss_history: ``(steps, B)`` per-world losses.
       terms: loss terms (c_pos [m], c_ori [rad], ...) of the best iterate; initial_terms: of the first.
       skipped_steps: updates skipped because the gradient was NaN/inf (``optax.apply_if_finite``);
-        nonzero means the rollout's gradient broke somewhere and is worth a look.
+        nonzero means the rollout's gradient broke somewhere and is worth a look. After
+        ``max_nonfinite`` consecutive skips the stage stops early (``len(terms_history)`` iterations ran).
       wall_time: [s].
     """
 
@@ -207,6 +230,17 @@ class OptimResult:
     terms_history: list
     wall_time: float
     skipped_steps: int = 0
+    # Simulation work of the optimiser (``None``: not counted; ``smdjax.optim.get_optimizer`` fills
+    # them for every method). A world-rollout is one world of one rollout call over the horizon;
+    # a gradient rollout (forward and backward through the simulator) counts once, in
+    # ``gradient_rollouts``, a forward-only one in ``forward_rollouts``; ``rollouts`` is their sum
+    # and ``substeps`` is ``rollouts`` times the scene's substeps per frame times the frames.
+    # ``objective_evaluations``: loss evaluations without physics (ReKep's solver).
+    rollouts: int | None = None
+    forward_rollouts: int | None = None
+    gradient_rollouts: int | None = None
+    substeps: int | None = None
+    objective_evaluations: int | None = None
 
 
 def make_optimizer(config: OptimConfig) -> optax.GradientTransformation:
@@ -299,13 +333,23 @@ def optimize_stage(
         if progress is not None:
             progress(i, float(per_world[0]))
         delta = new_delta
+        if int(opt_state.notfinite_count) >= config.max_nonfinite:
+            stopped_at = i + 1
+            break
+    else:
+        stopped_at = None
     if best_terms is None:
         raise OptimizationError("every iterate had a non-finite loss")
     skipped = int(opt_state.total_notfinite)
     if skipped:
+        stop = (
+            ""
+            if stopped_at is None
+            else f"; stopped after {stopped_at} iterations ({config.max_nonfinite} consecutive non-finite gradients)"
+        )
         warnings.warn(
             f"optimize_stage: {skipped} of {config.steps} updates were skipped because the gradient was "
-            "NaN/inf (check the rollout's gradient, e.g. with jax_debug_nans)",
+            f"NaN/inf{stop} (check the rollout's gradient, e.g. with jax_debug_nans)",
             RuntimeWarning,
             stacklevel=2,
         )
