@@ -23,6 +23,10 @@ from smdjax.dense.matching import CYCLE_TOLERANCE, LOW_CONFIDENCE_THRESHOLD, Key
 #: A transferred keypoint counts as correct within this fraction of the novel object's bounding-box
 #: diagonal (the same criterion as the dense evaluation, docs/dense.md).
 CORRECT_FRACTION_OF_DIAGONAL = 0.05
+#: With a calibrated model, a keypoint falls back to the template when its confidence (probability
+#: of being within 5% of the diagonal) is below this: more likely wrong than right. (The anchor
+#: threshold of the calibration, which asks for 90% precision, is meant for the tracker.)
+FALLBACK_CONFIDENCE = 0.5
 
 
 class TransferError(ValueError):
@@ -96,7 +100,8 @@ def transfer_particles(
       target_cloud: ``(M, 3)`` [m] observed cloud of the novel object.
       target_particle_q: ``(P, 3)`` [m] the novel object's particles (known mesh, believed state),
         onto which the matched points are snapped (nearest particle).
-      fallback_particles: optional ``(K,)`` particle ids used where the match has low confidence.
+      fallback_particles: optional ``(K,)`` particle ids used where the match has low confidence
+        (calibrated model: confidence below :data:`FALLBACK_CONFIDENCE` or score below ``threshold``).
       source_visible: optional ``(K,)`` bool, keypoint on a surface the cameras saw on the source.
       target_visible: optional ``(P,)`` bool, particle on a face the cameras see on the target.
         With both, a keypoint snaps only to particles of the same visibility: a cloud point lies
@@ -141,7 +146,10 @@ def transfer_particles(
         fallback = np.asarray(fallback_particles, np.int32).reshape(-1)
         if fallback.shape[0] != kps.shape[0]:
             raise TransferError(f"dense transfer: {fallback.shape[0]} fallback particles for {kps.shape[0]} keypoints")
-        used_fallback = np.asarray(match.low_confidence, bool)
+        if getattr(model, "calibration", None) is None:
+            used_fallback = np.asarray(match.low_confidence, bool)
+        else:
+            used_fallback = (match.confidence < FALLBACK_CONFIDENCE) | (match.score < threshold)
         particles = np.where(used_fallback, fallback, dense_particles).astype(np.int32)
     diagonal = float(np.linalg.norm(np.ptp(q, axis=0)))
     return TransferResult(particles, dense_particles, match, used_fallback, diagonal)
