@@ -103,7 +103,9 @@ class DataConfig:
         the cameras and a ``task`` state.
       sim_views: task families only: observations of every simulated state
         (:mod:`smdjax.dense.sim_states`, cached for the training seeds) added to the ``train``
-        split (0: procedural states only).
+        split (0: procedural states only), for the training seeds below ``sim_seeds``.
+      sim_seeds: task seeds ``0..sim_seeds-1`` have simulated states (missing ones raise
+        :class:`CacheError` naming the command that simulates them).
     """
 
     families: tuple[str, ...] = FAMILIES
@@ -128,6 +130,7 @@ class DataConfig:
     camera_jitter: float = 0.05
     occluder_prob: float = 0.5
     sim_views: int = 0
+    sim_seeds: int = 3
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -614,7 +617,14 @@ def _sim_state_count(config: DataConfig, family: str, seed: int) -> int:
     from smdjax.dense import sim_states
 
     path = sim_states.state_file(sim_states.default_cache_dir(), sim_states.SimStatesConfig(), family, seed)
-    return int(np.load(path)["q"].shape[0]) if path.is_file() else 0
+    if seed >= config.sim_seeds:
+        return 0
+    if not path.is_file():
+        raise CacheError(
+            f"dense data: sim_views={config.sim_views} needs the simulated states of {family} seed {seed} "
+            f"({path}); run: python -m smdjax.dense.sim_states --tasks {family} --seeds 0 {config.sim_seeds}"
+        )
+    return int(np.load(path)["q"].shape[0])
 
 
 def _generate_one(args) -> dict:
