@@ -43,9 +43,6 @@ from .tasks import get_task
 
 TRANSFER_METHODS = ("dense", "template")
 SPARSE_SELECTIONS = ("c_sparse", "generic", "dense_all")
-#: Rigid-keypoint transfer: each keypoint's normalised coordinates in the demonstration tool's
-#: observed bounding box, placed in the new tool's, snapped to the new tool's nearest observed point.
-RIGID_TRANSFER = "normalised observed bounding box, snapped to the observed cloud"
 
 
 def agent_method(fn):
@@ -351,8 +348,16 @@ class Agent:
         else:
             tool_cloud = perception.body_cloud([percept], poses=[tool_pose])
             model = self.task.agent_model(self.config.task_config, percept, tool_cloud, tool_pose)
-            rigid_keypoints = transfer_rigid_keypoints(lesson.tool_cloud, lesson.rigid_keypoints, tool_cloud)
+            from .dense.rigid import transfer_rigid_keypoints
+
+            rigid = transfer_rigid_keypoints(lesson.tool_cloud, lesson.rigid_keypoints, tool_cloud)
+            rigid_keypoints = rigid.positions
             skeleton_particles, record = self._transfer_deformable(model, percept)
+            record["transfer_rigid"] = {
+                "confidence_mean": float(np.mean(rigid.confidence)),
+                "fitness": float(rigid.fitness),
+                "scale": [float(v) for v in rigid.scale],
+            }
         self.model = model
         dense = self.config.tracker.dense
         self.belief = Belief(model, self.backend, self._observer(model, dense))
@@ -593,19 +598,3 @@ class Agent:
             "demo_rigid_body": self.lesson.rigid_keypoints[corr.rigid_indices],
             "observer_time_s": self.belief.observer.timing_report(),
         }
-
-
-def transfer_rigid_keypoints(source_cloud: np.ndarray, source_keypoints: np.ndarray, target_cloud: np.ndarray):
-    """Rigid keypoints ``(K, 3)`` [m] on a new tool, in its frame (see :data:`RIGID_TRANSFER`).
-
-    Args:
-      source_cloud: ``(N, 3)`` [m] the demonstration tool's observed points, its frame.
-      source_keypoints: ``(K, 3)`` [m] keypoints in that frame.
-      target_cloud: ``(M, 3)`` [m] the new tool's observed points, its frame.
-    """
-    lo_s, hi_s = perception.extent_box(source_cloud)
-    lo_t, hi_t = perception.extent_box(target_cloud)
-    u = (np.asarray(source_keypoints, np.float64) - lo_s) / np.maximum(hi_s - lo_s, 1e-9)
-    mapped = lo_t + u * (hi_t - lo_t)
-    idx, _ = perception.nearest_points(mapped, np.asarray(target_cloud, np.float64))
-    return np.asarray(target_cloud, np.float64)[idx]
