@@ -8,7 +8,7 @@ apply) with ``seed=<instance>`` and ``demo.seed`` fixed. Writes
 ``outputs/transfer-<task>-demo<demo seed>/instance-<seed>.json`` as soon as an instance finishes
 (atomically; a rerun skips the instances already there and runs again any it cannot read) and
 ``summary.json`` (success count, failure modules, one row per instance);
-``smdjax.tasks.transfer_sweep`` does the work. docs/results.md reports it.
+``smdjax.tasks.transfer_sweep`` does the work (docs/results.md reports ``experiments/evaluate.py``).
 """
 
 from __future__ import annotations

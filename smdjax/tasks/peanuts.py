@@ -55,7 +55,7 @@ DEFAULT_CONFIG = {
     "sweep_floor_height": 0.0005,  # height of the floor's top surface while sweeping [m]
     "tilt_back_deg": 20.0,  # carrying tilt (lip up)
     "pour_tilt_deg": 35.0,  # pouring tilt (lip down)
-    "pour_depth": 0.06,  # lip inside the opening while pouring [m] (0.08: seed 0 ok, less robust; docs/results.md)
+    "pour_depth": 0.06,  # lip inside the opening while pouring [m] (0.08: seed 0 ok, less robust; docs/history/results-2026-12-13-privileged.md)
     "pour_height": 0.045,  # lip height while pouring [m]
     "lift_height": 0.11,  # robot A's lift of the opening [m]
     "lift_pull": 0.0,  # ... and its move towards the closed end [m] (<0: out over the scoop)

@@ -10,5 +10,5 @@ optim:
   # keypoint costs judge only the final pose, so intermediate waypoints are free to wander with the
   # scoop full of loose peanuts (measured with 3 waypoints and a 5 cm lift pull: the scoop swung
   # 15 cm sideways and back, 2 of 7 peanuts flung out). Demonstration seed 0, executed on seeds 0-20:
-  # 1 waypoint 19 / 21, 3 waypoints 17 / 21 (seed 0 among the failures; docs/results.md).
+  # 1 waypoint 19 / 21, 3 waypoints 17 / 21 (seed 0 among the failures; docs/history/results-2026-12-13-privileged.md).
   num_waypoints: 1
