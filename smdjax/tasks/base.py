@@ -14,6 +14,7 @@ from __future__ import annotations
 import abc
 import copy
 import dataclasses
+import functools
 from typing import Any
 
 import numpy as np
@@ -77,6 +78,50 @@ class SuccessReport:
     metrics: dict
 
 
+@functools.cache
+def _config_type(name: str, schema: tuple) -> type:
+    fields = []
+    for key, default in schema:
+        if isinstance(default, tuple) and default and default[0] == "__section__":
+            sub = _config_type(f"{name}_{key}", default[1])
+            fields.append((key, sub))
+        else:
+            kind = Any if default is None else (tuple if isinstance(default, (list, tuple)) else type(default))
+            fields.append((key, kind))
+    return dataclasses.make_dataclass(name, fields, frozen=True)
+
+
+def _schema(defaults: dict) -> tuple:
+    """A hashable description of a default config: ``((key, default or ("__section__", schema)), ...)``."""
+    out = []
+    for key, value in defaults.items():
+        if isinstance(value, dict) and value and all(isinstance(k, str) for k in value):
+            out.append((key, ("__section__", _schema(value))))
+        else:
+            out.append((key, tuple(value) if isinstance(value, list) else (None if isinstance(value, dict) else value)))
+    return tuple(out)
+
+
+def config_dataclass(name: str, defaults: dict):
+    """A constructor of typed, frozen configs from dicts shaped like ``defaults``: ``make(config_dict)``
+    returns a dataclass instance whose fields are the keys (nested dicts become nested dataclasses,
+    lists become tuples; a key whose default is ``None`` or an empty mapping takes any value)."""
+    cls = _config_type(name, _schema(defaults))
+
+    def make(values: dict, kind=cls):
+        kwargs = {}
+        for f in dataclasses.fields(kind):
+            v = values[f.name]
+            if dataclasses.is_dataclass(f.type) and isinstance(v, dict):
+                v = make(v, f.type)
+            elif isinstance(v, list):
+                v = tuple(v)
+            kwargs[f.name] = v
+        return kind(**kwargs)
+
+    return make
+
+
 class Task(abc.ABC):
     """The contract between a task and the episode (:mod:`smdjax.pipeline`): every hook it calls.
 
@@ -104,6 +149,18 @@ class Task(abc.ABC):
     def default_config(self) -> dict:
         """The task's full default config (a deep copy)."""
         return copy.deepcopy(self.DEFAULT_CONFIG)
+
+    def typed_config(self, overrides: dict | None = None):
+        """The task's config as a typed, frozen dataclass (nested sections are dataclasses too:
+        ``cfg.physics.friction``), after the overrides are validated (:mod:`smdjax.validation`): the
+        schema is ``DEFAULT_CONFIG``, its types those of the defaults."""
+        from ..validation import validate_task_config
+        from .common import merge_config
+
+        validate_task_config(self.name, overrides, check_files=False)
+        return config_dataclass(f"{type(self).__name__}Config", self.DEFAULT_CONFIG)(
+            merge_config(self.DEFAULT_CONFIG, overrides)
+        )
 
     # ------------------------------------------------------------------ world
     @abc.abstractmethod
