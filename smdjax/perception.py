@@ -57,6 +57,12 @@ class PlanarBox:
         """``(7,)`` pose of the box's centre at height ``z``, +x along the heading."""
         return np.concatenate([[self.centre[0], self.centre[1], z], _yaw_quat(self.yaw)])
 
+    def back_pose(self) -> np.ndarray:
+        """``(7,)`` pose at the middle of the box's -x edge on the table, +x along the heading (the
+        frame of a family whose object starts at x = 0: a bag's closed end, a shirt's hem)."""
+        back = self.centre - 0.5 * self.extent[0] * np.array([np.cos(self.yaw), np.sin(self.yaw)])
+        return np.concatenate([[back[0], back[1], 0.0], _yaw_quat(self.yaw)])
+
 
 def planar_box(
     points: np.ndarray,
@@ -206,6 +212,19 @@ def sphere_centres(points: np.ndarray, radius: float, min_support: int = 4) -> n
             centres.append(centre)
         remaining &= ~explained
     return np.asarray(centres, np.float64).reshape(-1, 3)
+
+
+def with_registered_cloth(model, observed: np.ndarray):
+    """``model`` (a :class:`smdjax.tasks.base.TaskInstance`) with its cloth registered to the observed
+    deformable cloud ``observed (N, 3)`` (:func:`fit_cloth` from its rest shape) as its initial state;
+    loose particles keep their places."""
+    import dataclasses
+
+    scene = model.scene
+    n = scene.cloth.num_particles
+    fitted = fit_cloth(scene.cloth, scene.cloth.vertices, observed)
+    q = np.concatenate([fitted, scene.rest_positions()[n:]]).astype(np.float32)
+    return dataclasses.replace(model, scene=dataclasses.replace(scene, initial_particle_q=q))
 
 
 def fit_cloth(cloth_spec, placed_q: np.ndarray, observed: np.ndarray, config=None, rounds: int = 3, rng=None):

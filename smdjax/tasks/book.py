@@ -23,8 +23,6 @@ within ``success.max_axis_angle_deg`` of the backpack's bottom-to-opening axis a
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from .. import perception
@@ -205,17 +203,13 @@ class BookTask(Task):
             height=float(hi[0] - lo[0]), width=float(hi[1] - lo[1]), thickness=float(hi[2] - lo[2])
         )
         rigid = book_scene.make_book(kp)
-        c, s = np.cos(box.yaw), np.sin(box.yaw)
-        bottom = box.centre - 0.5 * box.extent[0] * np.array([c, s])
         draw = {
             "backpack_params": bp, "book_params": kp, "rigid": rigid,
             "rigid_regions": book_scene.book_regions(kp, rigid.surface_points), "cloth": None,
-            "backpack_pose": common.pose([bottom[0], bottom[1], 0.0], common.yaw_quat(box.yaw)),
+            "backpack_pose": box.back_pose(),
             "book_pose": np.asarray(tool_pose, np.float64),
         }  # fmt: skip
-        model = self.assemble(cfg, draw, seed=-1)
-        fitted = perception.fit_cloth(model.scene.cloth, model.scene.cloth.vertices, cloud)
-        return dataclasses.replace(model, scene=dataclasses.replace(model.scene, initial_particle_q=fitted))
+        return perception.with_registered_cloth(self.assemble(cfg, draw, seed=-1), cloud)
 
     # ------------------------------------------------------------ trajectories
     def grasp_particles(self, model: TaskInstance, keypoint_particle: int, count: int) -> np.ndarray:

@@ -232,17 +232,13 @@ class HangerTask(Task):
         sp = _shirt_params_from_footprint(cloud, box)
         hp = fit_hanger_params(tool_cloud)
         rigid = hanger_scene.make_hanger(hp)
-        c, s = np.cos(box.yaw), np.sin(box.yaw)
-        hem = box.centre - 0.5 * box.extent[0] * np.array([c, s])
         draw = {
             "shirt_params": sp, "hanger_params": hp, "rigid": rigid,
             "rigid_regions": hanger_scene.hanger_regions(hp, rigid.surface_points), "cloth": None,
-            "shirt_pose": common.pose([hem[0], hem[1], 0.0], common.yaw_quat(box.yaw)),
+            "shirt_pose": box.back_pose(),
             "hanger_pose": np.asarray(tool_pose, np.float64),
         }  # fmt: skip
-        model = self.assemble(cfg, draw, seed=-1)
-        fitted = perception.fit_cloth(model.scene.cloth, model.scene.cloth.vertices, cloud)
-        return dataclasses.replace(model, scene=dataclasses.replace(model.scene, initial_particle_q=fitted))
+        return perception.with_registered_cloth(self.assemble(cfg, draw, seed=-1), cloud)
 
     # ------------------------------------------------------------ trajectories
     def grasp_particles(self, model: TaskInstance, keypoint_particle: int, count: int) -> np.ndarray:

@@ -55,7 +55,7 @@ DEFAULT_CONFIG = {
     "sweep_floor_height": 0.0005,  # height of the floor's top surface while sweeping [m]
     "tilt_back_deg": 20.0,  # carrying tilt (lip up)
     "pour_tilt_deg": 35.0,  # pouring tilt (lip down)
-    "pour_depth": 0.06,  # lip inside the opening while pouring [m] (0.08: seed 0 ok, less robust; docs/history/results-2026-12-13-privileged.md)
+    "pour_depth": 0.06,  # lip inside the opening while pouring [m] (0.08: measured less robust)
     "pour_height": 0.045,  # lip height while pouring [m]
     "lift_height": 0.11,  # robot A's lift of the opening [m]
     "lift_pull": 0.0,  # ... and its move towards the closed end [m] (<0: out over the scoop)
@@ -253,9 +253,7 @@ class PeanutsTask(Task):
         cfg = common.merge_config(DEFAULT_CONFIG, {k: v for k, v in (config or {}).items() if k in _AGENT_KEYS})
         cloud = percept.clouds["deformable"]
         box = perception.planar_box(cloud, prior_yaw=0.0)
-        c, s = np.cos(box.yaw), np.sin(box.yaw)
-        closed = box.centre - 0.5 * box.extent[0] * np.array([c, s])
-        bag_pose = common.pose([closed[0], closed[1], 0.0], common.yaw_quat(box.yaw))
+        bag_pose = box.back_pose()
         peanuts = perception.sphere_centres(percept.clouds["loose"], cfg["peanut_radius"])
         if peanuts.shape[0] == 0:
             raise perception.PerceptionError("peanuts: no peanut found in the loose cloud")
@@ -269,11 +267,7 @@ class PeanutsTask(Task):
             "bag_pose": bag_pose, "pile_center": local[:, :2].mean(axis=0), "peanuts": peanuts,
             "scoop_start_x": float(scoop_local[0]), "scoop_pose": np.asarray(tool_pose, np.float64),
         }  # fmt: skip
-        model = self.assemble(cfg, draw, seed=-1)
-        n = model.scene.cloth.num_particles
-        fitted = perception.fit_cloth(model.scene.cloth, model.scene.cloth.vertices, cloud)
-        q = np.concatenate([fitted, model.scene.rest_positions()[n:]]).astype(np.float32)
-        return dataclasses.replace(model, scene=dataclasses.replace(model.scene, initial_particle_q=q))
+        return perception.with_registered_cloth(self.assemble(cfg, draw, seed=-1), cloud)
 
     # ------------------------------------------------------------ trajectories
     def lift_offset(self, model: TaskInstance, height: float) -> np.ndarray:

@@ -210,20 +210,16 @@ class RacketTask(Task):
         cfg = common.merge_config(DEFAULT_CONFIG, {k: v for k, v in (config or {}).items() if k in _AGENT_KEYS})
         params = fit_racket_params(tool_cloud)
         box = perception.planar_box(percept.clouds["deformable"], prior_yaw=0.0)
-        c, s = np.cos(box.yaw), np.sin(box.yaw)
-        closed_end = box.centre - 0.5 * box.extent[0] * np.array([c, s])
         draw = {
             "racket_params": params,
             "rigid": make_racket(params),
             "tip": _racket_extent(None, params)[2],
             "bag_length": float(box.extent[0]),
             "bag_width": float(box.extent[1]),
-            "bag_pose": np.concatenate([[closed_end[0], closed_end[1], 0.0], common.yaw_quat(box.yaw)]),
+            "bag_pose": box.back_pose(),
             "racket_pose": np.asarray(tool_pose, np.float64),
         }
-        model = self.assemble(cfg, draw, seed=-1)
-        fitted = perception.fit_cloth(model.scene.cloth, model.scene.cloth.vertices, percept.clouds["deformable"])
-        return dataclasses.replace(model, scene=dataclasses.replace(model.scene, initial_particle_q=fitted))
+        return perception.with_registered_cloth(self.assemble(cfg, draw, seed=-1), percept.clouds["deformable"])
 
     # ------------------------------------------------------------ trajectories
     def _demo_lift(self, instance: TaskInstance, num_frames: int) -> np.ndarray:
