@@ -57,8 +57,10 @@ def episodes():
             _counting(mp, cls, name, calls)
         together = batched.run_batched_episodes(configs)
         batched_calls = dict(calls)
-    alone = [run_episode(c) for c in configs]
-    return alone, together, batched_calls
+        calls.clear()
+        alone = [run_episode(c) for c in configs]
+        alone_calls = dict(calls)
+    return alone, together, (batched_calls, alone_calls)
 
 
 def test_a_batch_reproduces_the_episodes_run_one_by_one(episodes):
@@ -84,10 +86,11 @@ def test_a_batch_reproduces_the_episodes_run_one_by_one(episodes):
 
 
 def test_a_batch_demonstrates_once_and_steps_its_worlds_together(episodes):
-    _, together, calls = episodes
-    assert calls["World.demonstrate"] == 1
+    _, together, (calls, alone) = episodes
+    assert calls["World.demonstrate"] == 1 and alone["World.demonstrate"] == len(SEEDS)
     assert "World.step" not in calls, "every world step of the batch runs in a WorldBatch"
-    assert calls["WorldBatch.step"] >= 4 and calls["World._advance"] == len(SEEDS) * calls["WorldBatch.step"]
+    # the instances' commands have the same lengths: each batched step serves every instance
+    assert len(SEEDS) * calls["WorldBatch.step"] == alone["World.step"] == calls["World._advance"] >= 2 * 3
     # the only single-world predictions are the demonstration's replay in the one `learn`
     assert calls["Belief.predict"] == len(together[0].lesson.tracking)
     assert together[0].lesson is together[1].lesson
@@ -152,6 +155,10 @@ def test_the_harness_runs_each_cells_episodes_in_batches(tmp_path):
     assert len(batches) == 4, "a rerun resumes from the stored episodes"
     with pytest.raises(ValueError, match="eval.batch must be an integer >= 1"):
         run_episodes(specs, methods, EpisodeStore(tmp_path / "x"), batch=0, progress=False)
+    mjx = make_specs(methods, {"peanuts": {"task": "peanuts", "sim": {"backend": "mjx"}}}, [10000])
+    with pytest.raises(ValueError, match=r"needs sim.backend=newton.*ours on peanuts: 'mjx'"):
+        run_episodes(specs + mjx, methods, EpisodeStore(tmp_path / "y"), batch=2, progress=False)
+    assert not (tmp_path / "y").exists() or not any((tmp_path / "y").rglob("*.json"))
 
 
 def test_the_transfer_sweep_runs_its_instances_in_batches(tmp_path, monkeypatch):

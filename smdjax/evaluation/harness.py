@@ -294,6 +294,8 @@ def run_episodes(
         raise ValueError(f"eval.workers must be >= 0, got {workers}")
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         raise ValueError(f"eval.batch must be an integer >= 1, got {batch!r}")
+    if batch > 1 and batch_fn is None:
+        check_batchable(specs)
     records: dict[str, dict] = {}
     todo = []
     for spec in specs:
@@ -349,6 +351,15 @@ def run_episodes(
                 ray.shutdown()
     bar.close()
     return [records[spec.id] for spec in specs]
+
+
+def check_batchable(specs: list[EpisodeSpec]) -> None:
+    """Before any simulation: the default batch function needs every episode on ``sim.backend=newton``
+    (the backend with batched rollouts)."""
+    other = sorted({(s.method, s.task, (s.config.get("sim") or {}).get("backend", "newton")) for s in specs})
+    other = [f"{m} on {t}: {b!r}" for m, t, b in other if b != "newton"]
+    if other:
+        raise ValueError(f"eval.batch > 1 needs sim.backend=newton (batched rollouts); these use another: {other}")
 
 
 def batches(specs: list[EpisodeSpec], size: int) -> list[list[EpisodeSpec]]:
