@@ -14,7 +14,8 @@
    which it refuses unless every episode used a held-out seed.
 
 Seeds: ``first_seed .. first_seed + episodes - 1`` for every cell (the same instances for every
-method); the demonstration is the config's ``demo.seed``.
+method); the demonstration is the config's ``demo.seed``. Episodes run seed by seed (every cell of a seed
+before the next seed), so a run cut short has covered every cell alike.
 """
 
 from __future__ import annotations
@@ -126,7 +127,8 @@ def _episode_specs(cfg: dict, methods: dict[str, Method], cells: dict, task_conf
         base = episode_base(task_configs[task])
         preflight(chosen, base)
         specs += make_specs(chosen, {task: base}, seeds)
-    return specs
+    # seed-major (stable: cells keep their order within a seed), so a run cut short covers every cell
+    return sorted(specs, key=lambda spec: spec.seed)
 
 
 def _write_outputs(out: Path, results: dict, cfg: dict, methods: dict[str, Method], cells: dict) -> str:
