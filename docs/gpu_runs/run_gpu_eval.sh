@@ -3,7 +3,7 @@
 #   * the GPU: the main job `python experiments/optimize.py task=racket` on cuda:0 (JAX's GPU backend, so Newton
 #     runs on cuda:0), then experiments/bench_scaling.py (growth, batched worlds, camera) on the GPU;
 #   * the machine's other CPU cores: held-out evaluation episodes (`evaluate.py suite=single`, one process per
-#     episode, JAX_PLATFORMS=cpu, so Newton runs on the CPU) of the tasks named in EVAL_TASKS.
+#     episode, JAX_PLATFORMS=cpu, so Newton runs on the CPU): JOBS, lines "task seed" (default EVAL_TASKS x SEEDS).
 # Idempotent while the machine stays warm: a second call skips the set-up, the GPU jobs already done and the episodes
 # already stored under /tmp/eval, and copies everything done so far to $OUT.
 # Carries, in calls in quick succession (the machine stays warm 30 s between calls): .gpu-e1/part00, .gpu-e2/part01,
@@ -15,6 +15,7 @@ END=$(( $(date +%s) + ${BUDGET_S:-560} ))
 EVAL_TASKS=${EVAL_TASKS:-"book peanuts"}
 SEEDS=${SEEDS:-"$(seq 10000 10019)"}
 SLOTS=${SLOTS:-13}
+JOBS=${JOBS:-"$(for s in $SEEDS; do for t in $EVAL_TASKS; do echo "$t $s"; done; done)"}   # lines "task seed"
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/pkg:/tmp/site
 if [ ! -f /tmp/setup.done ]; then
   (cd /tmp/p && cat part00 part01 part02 > bundle.tar)
@@ -49,7 +50,7 @@ episode() {  # task seed: one held-out episode on one CPU core, resumable (evalu
 }
 export -f episode; export END
 gpu_jobs &
-for s in $SEEDS; do for t in $EVAL_TASKS; do echo "$t $s"; done; done | xargs -P $SLOTS -n 2 bash -c 'episode "$0" "$1"'
+echo "$JOBS" | xargs -P $SLOTS -n 2 bash -c 'episode "$0" "$1"'
 wait
 cp -r /tmp/gpu $OUT/gpu; rm -rf $OUT/gpu/main_job/*/rollout* 2>/dev/null
 mkdir -p $OUT/episodes && for d in /tmp/eval/*/episodes; do cp -r $d/* $OUT/episodes/ 2>/dev/null; done
