@@ -130,6 +130,7 @@ class _Record:
 def test_the_harness_runs_each_cells_episodes_in_batches(tmp_path):
     from smdjax.errors import EpisodeError
     from smdjax.evaluation import EpisodeStore, make_specs, parse_methods, run_episodes
+    from smdjax.evaluation.harness import batches as batches_of
 
     methods = parse_methods(
         {"ours": {"label": "Ours"}, "no_pos": {"label": "w/o pos", "overrides": {"optim": {"w_pos": 0.0}}}}
@@ -153,6 +154,13 @@ def test_the_harness_runs_each_cells_episodes_in_batches(tmp_path):
     assert rejected["success"] is False and "a rejected batch" in rejected["failure"]
     assert run_episodes(specs, methods, EpisodeStore(tmp_path), batch=2, batch_fn=batch_fn, progress=False) == records
     assert len(batches) == 4, "a rerun resumes from the stored episodes"
+    seed_major = sorted(specs, key=lambda spec: spec.seed)  # the evaluation's order
+    assert [[(s.method, s.seed) for s in run] for run in batches_of(seed_major, 2)] == [
+        [("ours", 10000), ("ours", 10001)],
+        [("no_pos", 10000), ("no_pos", 10001)],
+        [("ours", 10002)],
+        [("no_pos", 10002)],
+    ]
     with pytest.raises(ValueError, match="eval.batch must be an integer >= 1"):
         run_episodes(specs, methods, EpisodeStore(tmp_path / "x"), batch=0, progress=False)
     mjx = make_specs(methods, {"peanuts": {"task": "peanuts", "sim": {"backend": "mjx"}}}, [10000])

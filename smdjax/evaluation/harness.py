@@ -364,8 +364,10 @@ def check_batchable(specs: list[EpisodeSpec]) -> None:
 
 def batches(specs: list[EpisodeSpec], size: int) -> list[list[EpisodeSpec]]:
     """``specs`` in runs of at most ``size`` episodes of the same method on the same task (their
-    configs differ only in the seed), in the order of their first spec."""
+    configs differ only in the seed), ordered by their first spec's place in ``specs`` (seed-major specs
+    give seed-major batches: a run cut short has covered every cell alike)."""
     cells: dict = {}
-    for spec in specs:
-        cells.setdefault((spec.task, spec.method), []).append(spec)
-    return [cell[i : i + size] for cell in cells.values() for i in range(0, len(cell), size)]
+    for place, spec in enumerate(specs):
+        cells.setdefault((spec.task, spec.method), []).append((place, spec))
+    runs = [cell[i : i + size] for cell in cells.values() for i in range(0, len(cell), size)]
+    return [[spec for _, spec in run] for run in sorted(runs, key=lambda run: run[0][0])]
