@@ -34,7 +34,6 @@ MEAN_KEYS = (
     "wall_time_s",
     "final_c_pos_m",
     "final_c_ori_deg",
-    "keypoint_cost_final",
     "tracking_keypoint_error_mean_m",
     "transfer_keypoint_error_mean_m",
 )
@@ -225,8 +224,17 @@ def generalisation_table(results: dict, tasks: list[str], method: str = "ours") 
 
 
 def work_table(results: dict, methods: list[str], tasks: list[str], labels: dict[str, str]) -> str:
-    """Gradient vs sampling: success, final keypoint cost, optimiser work and wall time per episode."""
-    head = ["Task", "Method", "success", "keypoint cost", "rollouts", "substeps", "wall time [s]"]
+    """Gradient vs sampling: success, final believed costs, optimiser work and wall time per episode."""
+    head = [
+        "Task",
+        "Method",
+        "success",
+        "final c_pos [m]",
+        "final c_ori [deg]",
+        "rollouts",
+        "substeps",
+        "wall time [s]",
+    ]
     rows = []
     for t in tasks:
         for m in methods:
@@ -238,7 +246,8 @@ def work_table(results: dict, methods: list[str], tasks: list[str], labels: dict
                     t,
                     labels.get(m, m),
                     _cell_text(c),
-                    _number(c["mean_keypoint_cost_final"], ".4f"),
+                    _number(c["mean_final_c_pos_m"], ".4f"),
+                    _number(c["mean_final_c_ori_deg"], ".1f"),
                     _number(c["mean_optimizer_rollouts"], ".0f"),
                     _number(c["mean_optimizer_substeps"], ".3g"),
                     _number(c["mean_wall_time_s"], ".0f"),
@@ -275,7 +284,8 @@ def bar_chart(results: dict, methods: list[str], tasks: list[str], labels: dict[
         ax.errorbar(
             x + (i - (len(methods) - 1) / 2) * width,
             rate,
-            yerr=[rate - lo, hi - rate],
+            # clipped: a Wilson bound equals the rate up to rounding at 0% and 100%
+            yerr=[np.clip(rate - lo, 0, None), np.clip(hi - rate, 0, None)],
             fmt="none",
             ecolor="k",
             capsize=2,
