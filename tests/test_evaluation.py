@@ -209,6 +209,27 @@ def test_ray_fan_out_loses_only_the_killed_workers_episode(tmp_path):
     assert json.loads(EpisodeStore(tmp_path).path(specs[1]).read_text())["summary"] == lost
 
 
+def test_a_rerun_runs_lost_episodes_again_but_not_failed_ones(tmp_path):
+    from smdjax.evaluation.harness import is_lost, lost_episode
+
+    methods, specs = _specs([10001, 10002], names=("ours",))
+    store = EpisodeStore(tmp_path)
+    failed = {"summary": {"success": False, "failure_module": "optimization"}, "completed": True, "worker": {"pid": 1}}
+    store.write(specs[0], failed, methods["ours"])
+    store.write(specs[1], lost_episode(specs[1], MemoryError("node out of memory")), methods["ours"])
+    assert not is_lost(store.load(specs[0])) and is_lost(store.load(specs[1]))
+    ran = []
+
+    def counted(config):
+        ran.append(config["seed"])
+        return fake_episode(config)
+
+    records = run_episodes(specs, methods, store, episode_fn=counted, progress=False)
+    assert ran == [10002]  # the lost one only; the failure is an outcome and stays
+    assert records[0]["summary"]["failure_module"] == "optimization"
+    assert not is_lost(records[1]) and records[1]["summary"]["success"] is True
+
+
 # ---------------------------------------------------------------------------------------------- reports
 def _cfg(tmp_path, **changes):
     cfg = {

@@ -8,7 +8,8 @@
 * :func:`run_episodes`: the episodes not stored yet, in-process (``workers=0``) or one Ray task each
   (``ray.init()`` on ``workers`` local cores, or joining the cluster at ``address``). An exception
   inside an episode is a failure with its module and cause; a worker that dies or is killed loses
-  only its episode, recorded as a failure (module ``other``) with Ray's reason. A tqdm bar counts
+  only its episode, recorded as a failure (module ``other``) with Ray's reason, and a rerun runs
+  such a lost episode again (:func:`is_lost`: a lost worker is no outcome of the method). A tqdm bar counts
   episodes. With ``batch > 1`` (``eval.batch``) the episodes of one method on one task run ``batch``
   at a time as one batched episode (:func:`smdjax.batched.run_batched_episodes`: one Ray task per
   batch; a lost worker loses its batch's episodes).
@@ -176,6 +177,15 @@ def _episode_result(spec: EpisodeSpec, outcome, t0: float) -> dict:
     return {"summary": summary, "rollout": rollout, "completed": completed, "worker": worker}
 
 
+#: The failure text of an episode whose worker was lost (killed, out of memory, ...).
+LOST_PREFIX = "worker lost: "
+
+
+def is_lost(record: dict) -> bool:
+    """Whether a stored episode is a lost worker's (:func:`lost_episode`): it never ran to an outcome."""
+    return record.get("worker") is None and str(record["summary"].get("failure", "")).startswith(LOST_PREFIX)
+
+
 def lost_episode(spec: EpisodeSpec, err: BaseException) -> dict:
     """The result of an episode whose worker died, was killed or could not run it."""
     return {
@@ -184,7 +194,7 @@ def lost_episode(spec: EpisodeSpec, err: BaseException) -> dict:
             "seed": spec.seed,
             "success": False,
             "failure_module": "other",
-            "failure": f"worker lost: {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
+            "failure": f"{LOST_PREFIX}{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
         },
         "rollout": None,
         "completed": False,
@@ -300,6 +310,11 @@ def run_episodes(
     todo = []
     for spec in specs:
         stored = store.load(spec)
+        if stored is not None and is_lost(stored):
+            # a lost worker (e.g. killed by the host running out of memory) is no outcome of the
+            # method: run it again; if it is lost again, that run's record counts as a failure
+            store.say(f"{store.path(spec)}: its worker was lost ({stored['summary']['failure']}); running it again")
+            stored = None
         if stored is None:
             todo.append(spec)
         else:
