@@ -7,7 +7,8 @@ rejects broken meshes with a :class:`MeshError` that says what is wrong.
 * Rigid: :func:`align_rigid_mesh` puts the mesh into its family's body frame (registered to the
   task's procedural reference shape, so the modelling direction of the file does not matter) and
   :func:`rigid_from_mesh` turns it into a kinematic :class:`~smdjax.sim.base.RigidSpec`
-  (area-sampled surface points, a few oriented boxes as collision primitives).
+  (area-sampled surface points; oriented boxes fitted to clusters of its solid as collision
+  primitives, :func:`collision_boxes`).
 * Deformable: :func:`cloth_from_mesh` turns a mesh into a :class:`~smdjax.scenes.cloth.ClothMesh`
   (resampled to a simulable particle count, laid out flat with an opening towards +x, template
   coordinates, skeleton points by farthest point sampling) with named regions found on the
@@ -39,7 +40,7 @@ MAX_DIAGONAL = 3.0
 DEGENERATE_AREA_FRACTION = 1e-12
 # Default sizes of the derived simulation objects.
 DEFAULT_SURFACE_POINTS = 512
-DEFAULT_COLLISION_BOXES = 4
+DEFAULT_COLLISION_BOXES = 32
 DEFAULT_CLOTH_PARTICLES = 400
 DEFAULT_SKELETON_POINTS = 40
 
@@ -235,6 +236,159 @@ def principal_frame(vertices: np.ndarray, faces: np.ndarray | None = None) -> tu
 # --------------------------------------------------------------------------------------------
 # Rigid
 # --------------------------------------------------------------------------------------------
+# Collision model of a user rigid body: oriented boxes fitted to clusters of its solid
+# (:func:`collision_boxes`).
+#: Voxels along the bounding-box diagonal: the resolution of the solid the boxes are fitted to.
+COLLISION_VOXELS_PER_DIAGONAL = 128
+#: Surface samples per voxel face area (every surface voxel gets several samples).
+COLLISION_SAMPLES_PER_VOXEL_AREA = 4.0
+COLLISION_MAX_SAMPLES = 200_000
+#: Least half thickness of a collision box [m]: an open sheet (zero thickness) collides as a 4 mm
+#: plate, like the procedural racket's string bed.
+MIN_BOX_HALF_THICKNESS = 0.002
+#: Clusters the solid is first cut into (k-means), before neighbouring clusters are merged.
+INITIAL_CLUSTERS = 384
+#: Each cluster may merge with one of its this many nearest clusters (by centre).
+MERGE_NEIGHBOURS = 8
+#: Once at most ``max_boxes`` remain, a merge still happens while the volume it adds is below a
+#: layer this many voxels thick over the merged box's surface (sampling noise, a face's own plate).
+MERGE_SLACK_VOXELS = 0.1
+
+
+def _principal_axes(points: np.ndarray) -> np.ndarray:
+    """Right-handed principal axes ``(3, 3)`` (columns, largest variance first) of ``points (N, 3)``."""
+    if len(points) < 3:
+        return np.eye(3)
+    _, vecs = np.linalg.eigh(np.cov((points - points.mean(0)).T))
+    axes = vecs[:, ::-1].copy()
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] *= -1
+    return axes
+
+
+def _oriented_box(points: np.ndarray, axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tight box of ``points (N, 3)`` [m] along ``axes (3, 3)``: ``(centre (3,), half extents (3,))``,
+    each half extent at least :data:`MIN_BOX_HALF_THICKNESS`."""
+    local = points @ axes
+    lo, hi = local.min(0), local.max(0)
+    return axes @ (0.5 * (lo + hi)), np.maximum(0.5 * (hi - lo), MIN_BOX_HALF_THICKNESS)
+
+
+def _box_volume(half: np.ndarray) -> float:
+    return float(np.prod(2.0 * half))
+
+
+def _box_area(half: np.ndarray) -> float:
+    a, b, c = 2.0 * half
+    return float(2.0 * (a * b + b * c + c * a))
+
+
+def _smallest_box(points: np.ndarray, frames: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``(axes (3, 3), half extents (3,))`` of the smallest tight box of ``points`` along its principal
+    axes or one of ``frames`` (the merged clusters' own: the principal axes of a merged cluster tilt
+    when one part is sampled more densely, which would inflate its box)."""
+    best = None
+    for axes in [_principal_axes(points), *frames]:
+        half = _oriented_box(points, axes)[1]
+        if best is None or _box_volume(half) < _box_volume(best[1]):
+            best = (axes, half)
+    return best
+
+
+def solid_points(mesh: TriangleMesh, seed: int = 0) -> tuple[np.ndarray, float]:
+    """Points filling the solid of ``mesh`` and the voxel size [m] they were found at.
+
+    The surface is sampled densely and voxelised (:data:`COLLISION_VOXELS_PER_DIAGONAL`); voxels
+    enclosed by surface voxels are the inside of a closed shell. Returns ``(points (N, 3) [m]: the
+    surface samples and the centres of the enclosed voxels, voxel)``; an open sheet stays a sheet.
+    """
+    from scipy import ndimage
+
+    voxel = mesh.diagonal / COLLISION_VOXELS_PER_DIAGONAL
+    area = float(mesh.face_areas().sum())
+    count = int(min(COLLISION_MAX_SAMPLES, max(2000, COLLISION_SAMPLES_PER_VOXEL_AREA * area / voxel**2)))
+    samples = np.concatenate([sample_surface(mesh, count, seed), mesh.vertices])
+    origin = samples.min(0) - voxel
+    index = np.floor((samples - origin) / voxel).astype(np.int64)
+    surface = np.zeros(index.max(0) + 2, bool)
+    surface[tuple(index.T)] = True
+    interior = np.argwhere(ndimage.binary_fill_holes(surface) & ~surface)
+    return np.concatenate([samples, origin + (interior + 0.5) * voxel]), voxel
+
+
+def _kmeans(points: np.ndarray, k: int, iterations: int = 8) -> np.ndarray:
+    """Cluster labels ``(N,)`` of k-means started at farthest-point samples (deterministic)."""
+    k = min(k, len(points))
+    chosen = [0]
+    d2 = ((points - points[0]) ** 2).sum(-1)
+    for _ in range(k - 1):
+        chosen.append(int(np.argmax(d2)))
+        d2 = np.minimum(d2, ((points - points[chosen[-1]]) ** 2).sum(-1))
+    centres = points[chosen]
+    labels = np.zeros(len(points), np.int64)
+    for _ in range(iterations):
+        d2 = (points**2).sum(-1)[:, None] - 2.0 * points @ centres.T + (centres**2).sum(-1)[None]
+        labels = np.argmin(d2, axis=1)
+        counts = np.bincount(labels, minlength=k)
+        sums = np.stack([np.bincount(labels, weights=points[:, i], minlength=k) for i in range(3)], -1)
+        centres = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], centres)
+    return labels
+
+
+def collision_boxes(mesh: TriangleMesh, max_boxes: int = DEFAULT_COLLISION_BOXES, seed: int = 0) -> np.ndarray:
+    """Oriented boxes ``(K, 10)`` (centre [m], quaternion xyzw, half extents [m]) approximating the
+    solid of ``mesh``, ``K <= max_boxes``.
+
+    The solid (:func:`solid_points`) is cut into :data:`INITIAL_CLUSTERS` small clusters (k-means),
+    each with its tight principal-frame box; then, bottom-up, the pair of neighbouring clusters whose
+    merged box adds the least volume (merged box minus both boxes) is merged, while more than
+    ``max_boxes`` remain or a merge adds less than a thin layer (:data:`MERGE_SLACK_VOXELS`) over
+    the merged box. A racket's string bed thus merges into
+    plates of its own thickness and its frame ring into arcs, instead of one box as thick as the
+    frame over the whole head; a box-shaped mesh ends as one box.
+    """
+    import heapq
+
+    if max_boxes < 1:
+        raise ValueError(f"collision_boxes: max_boxes must be >= 1, got {max_boxes}")
+    points, voxel = solid_points(mesh, seed)
+    labels = _kmeans(points, INITIAL_CLUSTERS)
+    clusters = {int(i): points[labels == i] for i in np.unique(labels)}
+    boxes = {i: _smallest_box(c, []) for i, c in clusters.items()}  # id -> (axes, half extents)
+    heap: list = []
+
+    def push_pairs(ids):
+        alive = np.array(sorted(clusters))
+        centres = np.stack([clusters[int(i)].mean(0) for i in alive])
+        for i in ids:
+            nearest = alive[np.argsort(((centres - clusters[i].mean(0)) ** 2).sum(-1))[1 : MERGE_NEIGHBOURS + 1]]
+            for j in (int(j) for j in nearest):
+                axes, half = _smallest_box(np.concatenate([clusters[i], clusters[j]]), [boxes[i][0], boxes[j][0]])
+                added = _box_volume(half) - _box_volume(boxes[i][1]) - _box_volume(boxes[j][1])
+                heapq.heappush(heap, (added, min(i, j), max(i, j), _box_area(half)))
+
+    push_pairs(list(clusters))
+    next_id = max(clusters) + 1
+    while len(clusters) > 1:
+        if not heap:  # every queued pair is gone: pair the remaining clusters anew
+            push_pairs(list(clusters))
+        added, i, j, area = heapq.heappop(heap)
+        if i not in clusters or j not in clusters:
+            continue
+        if len(clusters) <= max_boxes and added > MERGE_SLACK_VOXELS * voxel * area:
+            break
+        clusters[next_id] = np.concatenate([clusters.pop(i), clusters.pop(j)])
+        boxes[next_id] = _smallest_box(clusters[next_id], [boxes.pop(i)[0], boxes.pop(j)[0]])
+        push_pairs([next_id])
+        next_id += 1
+    result = []
+    for i in sorted(clusters):
+        axes, half = boxes[i]
+        centre = _oriented_box(clusters[i], axes)[0]
+        result.append(np.concatenate([centre, matrix_to_quat_np(axes), half]))
+    return np.asarray(result, np.float64)
+
+
 def rigid_from_mesh(
     mesh: TriangleMesh,
     num_surface_points: int = DEFAULT_SURFACE_POINTS,
@@ -244,14 +398,13 @@ def rigid_from_mesh(
 ) -> RigidSpec:
     """A kinematic rigid body from a mesh.
 
-    Collision: the mesh's oriented bounding box (PCA frame) is cut into ``num_boxes`` slabs along
-    its longest axis and each slab is replaced by the tight oriented box of the surface inside it,
-    which follows tapered and bent shapes better than one box. Surface points are area-sampled.
+    Collision: at most ``num_boxes`` oriented boxes fitted to clusters of the mesh's solid
+    (:func:`collision_boxes`); surface points are area-sampled.
 
     Args:
       mesh: a validated mesh [m].
       num_surface_points: ``N`` surface samples.
-      num_boxes: number of collision boxes (>= 1).
+      num_boxes: most collision boxes (>= 1).
       recenter: put the body origin at the centre of the oriented bounding box (else keep the file's).
       seed: sampling seed.
 
@@ -260,31 +413,14 @@ def rigid_from_mesh(
     """
     if num_boxes < 1:
         raise ValueError(f"rigid_from_mesh: num_boxes must be >= 1, got {num_boxes}")
-    dense = np.concatenate([sample_surface(mesh, max(4 * num_surface_points, 2000), seed + 1), mesh.vertices])
-    centre, axes = principal_frame(mesh.vertices, mesh.faces)
+    centre, _ = principal_frame(mesh.vertices, mesh.faces)
     offset = centre if recenter else np.zeros(3)
-    vertices = mesh.vertices - offset
-    dense = dense - offset
-    local = (dense - (centre - offset)) @ axes
-    lo, hi = local[:, 0].min(), local[:, 0].max()
-    edges = np.linspace(lo, hi, num_boxes + 1)
-    quat = matrix_to_quat_np(axes)
-    boxes = []
-    for k in range(num_boxes):
-        sel = (local[:, 0] >= edges[k]) & (local[:, 0] <= edges[k + 1])
-        if not sel.any():
-            continue
-        bmin, bmax = local[sel].min(0), local[sel].max(0)
-        bmin[0], bmax[0] = edges[k], edges[k + 1]
-        half = np.maximum(0.5 * (bmax - bmin), 1e-4)
-        c = (centre - offset) + axes @ (0.5 * (bmin + bmax))
-        boxes.append(np.concatenate([c, quat, half]))
-    surface = sample_surface(TriangleMesh(vertices, mesh.faces), num_surface_points, seed)
+    body = TriangleMesh(mesh.vertices - offset, mesh.faces, mesh.source)
     return RigidSpec(
         capsules=np.zeros((0, 7)),
-        boxes=np.asarray(boxes, np.float64),
-        surface_points=surface,
-        mesh_vertices=vertices,
+        boxes=collision_boxes(body, num_boxes, seed + 1),
+        surface_points=sample_surface(body, num_surface_points, seed),
+        mesh_vertices=body.vertices,
         mesh_faces=mesh.faces.astype(np.int32),
     )
 

@@ -82,17 +82,60 @@ def test_rigid_from_mesh_gives_a_rigid_spec():
     mesh = validate_mesh(box.vertices, box.faces)
     spec = rigid_from_mesh(mesh, num_surface_points=300, num_boxes=3, seed=0)
     assert isinstance(spec, RigidSpec)
-    assert spec.surface_points.shape == (300, 3) and spec.boxes.shape == (3, 10)
+    assert spec.surface_points.shape == (300, 3)
     np.testing.assert_allclose(spec.mesh_vertices.mean(0), 0.0, atol=1e-9)  # recentred
-    # Boxes tile the oriented bounding box: total volume equals the box volume.
-    vol = np.prod(2 * spec.boxes[:, 7:], axis=1).sum()
-    np.testing.assert_allclose(vol, 0.3 * 0.2 * 0.05, rtol=1e-2)
+    # a box-shaped mesh collides as one box, the mesh's own
+    assert spec.boxes.shape == (1, 10)
+    # (to 3 mm: the principal frame of the samples tilts a little from the box's own)
+    np.testing.assert_allclose(np.sort(2 * spec.boxes[0, 7:]), [0.05, 0.2, 0.3], atol=3e-3)
+    np.testing.assert_allclose(spec.boxes[0, :3], 0.0, atol=1e-3)
     # Surface points lie on the surface.
     half = np.array([0.15, 0.1, 0.025])
     dist = np.min(np.abs(np.abs(spec.surface_points) - half), axis=1)
     assert np.all(dist < 1e-9) and np.all(np.abs(spec.surface_points) <= half + 1e-9)
     again = rigid_from_mesh(mesh, num_surface_points=300, num_boxes=3, seed=0)
     np.testing.assert_array_equal(again.surface_points, spec.surface_points)
+    np.testing.assert_array_equal(again.boxes, spec.boxes)
+
+
+def _occupied(points, capsules, boxes):
+    """Which ``points (N, 3)`` lie inside any capsule ``(C, 7)`` or oriented box ``(K, 10)``."""
+    from smdjax.geometry_np import quat_to_matrix
+
+    inside = np.zeros(len(points), bool)
+    for c in capsules:
+        a, ab = c[:3], c[3:6] - c[:3]
+        t = np.clip((points - a) @ ab / (ab @ ab), 0.0, 1.0)
+        inside |= np.linalg.norm(points - a - t[:, None] * ab, axis=1) <= c[6]
+    for b in boxes:
+        inside |= np.all(np.abs((points - b[:3]) @ np.asarray(quat_to_matrix(b[3:7]))) <= b[7:10], axis=1)
+    return inside
+
+
+#: The collision model of the procedural racket's render mesh against the racket's own primitives
+#: (16 frame capsules, a 4 mm string bed): measured IoU 0.60 with the default 32 boxes (the four
+#: slab boxes it replaced: 0.28, a 22 mm thick head).
+RACKET_COLLISION_IOU = 0.55
+
+
+def test_collision_boxes_follow_a_racket_frame_and_its_string_bed():
+    from smdjax.scenes.racket import make_racket, sample_racket
+
+    racket = make_racket(sample_racket("tennis", np.random.default_rng(0), (1.0, 1.0)), seed=0)
+    spec = rigid_from_mesh(validate_mesh(racket.mesh_vertices, racket.mesh_faces), recenter=False, seed=0)
+    assert 1 <= len(spec.boxes) <= 32
+    lo, hi = racket.mesh_vertices.min(0) - 0.02, racket.mesh_vertices.max(0) + 0.02
+    points = lo + np.random.default_rng(0).random((200_000, 3)) * (hi - lo)
+    ours = _occupied(points, spec.capsules, spec.boxes)
+    truth = _occupied(points, racket.capsules, racket.boxes)
+    assert np.sum(ours & truth) / np.sum(ours | truth) > RACKET_COLLISION_IOU
+    assert np.sum(truth & ~ours) < 0.05 * np.sum(truth)  # it covers the racket
+    # thickness across the string bed's centre and across the frame at the head's tip [m]
+    z = np.linspace(-0.05, 0.05, 2001)
+    for x, want in ((racket.boxes[0, 0], 0.004), (racket.capsules[3, 0], 2 * 0.011)):
+        line = np.column_stack([np.full_like(z, x), np.zeros_like(z), z])
+        thickness = _occupied(line, spec.capsules, spec.boxes).sum() * (z[1] - z[0])
+        assert thickness == pytest.approx(want, abs=0.002)
 
 
 @pytest.mark.parametrize("shape", ["coarse_sheet", "fine_sheet"])
