@@ -27,9 +27,7 @@ models were before flex existed:
   ``scene.friction``.
 
 Reverse mode: every substep runs :func:`smdjax.sim.mjx_solver.step` (fixed solver iteration
-count instead of MJX's ``while_loop``; the constraint solve is differentiated implicitly, as the
-solution of its problem, so the gradient does not depend on the solver ``"auto"`` picks) inside
-``jax.checkpoint``; substeps and frames are
+count instead of MJX's ``while_loop``) inside ``jax.checkpoint``; substeps and frames are
 ``lax.scan`` loops, worlds are ``vmap``-ed, and the whole rollout is one module-level ``jax.jit``
 keyed on the model's structure and the shapes (rollouts of scenes of equal structure share one
 compilation). Only ``(qpos, qvel, qacc_warmstart)`` is carried between
@@ -98,9 +96,6 @@ class MjxOptions:
       checkpoint: wrap each substep in ``jax.checkpoint`` (reverse-mode memory O(F * substeps)).
       solver_early_exit: keep MJX's solver tolerance test (see :func:`smdjax.sim.mjx_solver.solve`;
         off by default so gradients match finite differences).
-      gradient: how a substep's constraint solve is differentiated (:func:`smdjax.sim.mjx_solver.solve`):
-        ``"implicit"`` (default: the derivative of the constraint problem's solution, whichever solver
-        found it) or ``"unrolled"`` (through the solver's iterations; CG's explodes on large scenes).
       max_contact_points: MJX's ``max_contact_points`` (an MJCF ``<numeric>``): after the collision
         functions, only this many contacts (the most penetrating) enter the constraint solver.
         ``None``: :func:`default_max_contact_points` of the scene; ``0``: no cap (every candidate pair
@@ -120,7 +115,6 @@ class MjxOptions:
     max_contact_pairs: int = MAX_CONTACT_PAIRS
     checkpoint: bool = True
     solver_early_exit: bool = False
-    gradient: str = "implicit"
     max_contact_points: int | None = None
     max_geom_pairs: int | None = None
 
@@ -360,7 +354,6 @@ class _Statics:
     grasp_damping: tuple[float, ...]
     checkpoint: bool
     solver_early_exit: bool
-    gradient: str
 
 
 def _world_rollout(statics: _Statics, model, data0, rest, q, qd, rigid_poses, grasp_targets):
@@ -390,7 +383,7 @@ def _world_rollout(statics: _Statics, model, data0, rest, q, qd, rigid_poses, gr
             mocap_quat=_xyzw_to_wxyz(pose[None, 3:]),
             qfrc_applied=qfrc,
         )
-        d = mjx_solver.step(model, d, statics.solver_early_exit, statics.gradient)
+        d = mjx_solver.step(model, d, statics.solver_early_exit)
         return _Carry(d.qpos, d.qvel, d.qacc_warmstart), None
 
     if statics.checkpoint:
@@ -440,8 +433,6 @@ class MjxRollout:
         from . import mjx_solver
 
         mjx_solver.check_supported()
-        if options.gradient not in mjx_solver.GRADIENTS:
-            raise ValueError(f"MJX backend: gradient must be one of {mjx_solver.GRADIENTS}, got {options.gradient!r}")
         grasp = np.asarray(scene.grasp_indices, np.int64).reshape(-1)
         if np.any((grasp < 0) | (grasp >= scene.cloth.num_particles)):
             raise ValueError(f"grasp_indices must index cloth particles in [0, {scene.cloth.num_particles})")
@@ -466,7 +457,6 @@ class MjxRollout:
             grasp_damping=tuple(float(c) for c in damping),
             checkpoint=bool(options.checkpoint),
             solver_early_exit=bool(options.solver_early_exit),
-            gradient=str(options.gradient),
         )
 
     def initial_state(self) -> SimState:

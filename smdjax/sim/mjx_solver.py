@@ -81,20 +81,16 @@ def _fixed_while(cond_fun, body_fun, init_val, max_iter: int):
     return val
 
 
-#: How :func:`solve` is differentiated: ``"implicit"`` (the derivative of the constraint problem's
-#: solution, :func:`_implicit_solution`) or ``"unrolled"`` (through every solver iteration).
-GRADIENTS = ("implicit", "unrolled")
-
-
-def _iterate(m, d, early_exit: bool):
-    """MJX's Newton/CG iterations with a fixed budget: the solver context at the last iterate.
+def solve(m, d, early_exit: bool = False):
+    """Constraint forces by MJX's Newton/CG solver with a fixed iteration budget.
 
     Same algorithm as ``mujoco.mjx._src.solver.solve`` (warm start, line search, Newton or
     Polak-Ribiere CG updates), but the outer loop is a ``lax.scan`` of ``m.opt.iterations`` steps
     so reverse-mode AD works. ``early_exit=True`` keeps MJX's tolerance test (later iterations
-    become no-ops, the result equals ``mjx.step``); ``False`` always runs every iteration, which
-    keeps the result a smooth function of the inputs: with the tolerance test the iteration count
-    jumps between nearby inputs and gradients disagree with finite differences by a few percent.
+    become no-ops, the result equals ``mjx.step``); ``False`` (default) always runs every
+    iteration, which keeps the result a smooth function of the inputs: with the tolerance test the
+    iteration count jumps between nearby inputs and gradients disagree with finite differences
+    by a few percent.
     """
     import mujoco
     from mujoco.mjx._src import math as mjx_math
@@ -143,84 +139,14 @@ def _iterate(m, d, early_exit: bool):
         warm = S.Context.create(m, d.replace(qacc=d.qacc_warmstart), grad=False)
         smth = S.Context.create(m, d.replace(qacc=d.qacc_smooth), grad=False)
         qacc = jnp.where(warm.cost < smth.cost, d.qacc_warmstart, d.qacc_smooth)
-    ctx = S.Context.create(m, d.replace(qacc=qacc))
-    return _fixed_while(cond, body, ctx, int(m.opt.iterations))
+    d = d.replace(qacc=qacc)
+
+    ctx = S.Context.create(m, d)
+    ctx = _fixed_while(cond, body, ctx, int(m.opt.iterations))
+    return d.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc, "_impl.efc_force": ctx.efc_force})
 
 
-def _constraint_forces(m, d, qacc):
-    """At ``qacc (nv,)``: the cost's gradient ``M qacc - qfrc_smooth - qfrc_constraint (nv,)``, the
-    constraint force in joint space ``(nv,)`` and per constraint row ``(nefc,)`` (MJX's own
-    constraint update; the active set is the one at ``qacc``)."""
-    from mujoco.mjx._src import solver as S
-
-    ctx = S.Context.create(m, d.replace(qacc=qacc), grad=False)
-    return ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint, ctx.qfrc_constraint, ctx.efc_force
-
-
-def _implicit_solution(early_exit: bool):
-    """``(m, d) -> (qacc, qfrc_constraint, efc_force)``: the solver's last iterate, differentiated as the
-    solution of the constraint problem instead of through the iterations.
-
-    MuJoCo's constraint solve minimises a convex, piecewise-quadratic cost of ``qacc``; at its
-    minimum the gradient ``g(qacc, d) = M qacc - qfrc_smooth - J^T f(qacc)`` vanishes, so by the
-    implicit function theorem ``d qacc = -H^{-1} (dg/dd) dd`` with the cost's Hessian
-    ``H = dg/dqacc = M + J^T D_active J`` (taken by forward mode at the iterate, so both cones are
-    covered). This derivative depends on the problem only, not on the solver that found the
-    minimum, its warm start or its iteration count. Differentiating through the iterations instead
-    carries the line search's and CG's step-size derivatives: on the peanuts bag (294 dofs, CG) the
-    backward pass grew the gradient ~3e3 times per substep and overflowed float32 within a frame.
-    """
-
-    # ``m`` is an argument, not a closure: inside the jitted rollout it is traced, and custom_jvp
-    # functions may not close over tracers. Its tangent is dropped: rollouts differentiate with
-    # respect to the data (state, tool poses, applied forces), never the model.
-    @jax.custom_jvp
-    def solution(model, d):
-        ctx = _iterate(model, d, early_exit)
-        return ctx.qacc, ctx.qfrc_constraint, ctx.efc_force
-
-    @solution.defjvp
-    def solution_jvp(primals, tangents):
-        (model, d), (_, d_dot) = primals, tangents
-        qacc, qfrc, efc = solution(model, d)
-        qacc = jax.lax.stop_gradient(qacc)
-
-        def gradient_at(data, x):
-            return _constraint_forces(model, data, x)[0]
-
-        # dg/dd . d_dot at the fixed iterate (the qacc entry of d is replaced, so its tangent drops)
-        _, g_dot = jax.jvp(lambda data: gradient_at(data, qacc), (d,), (d_dot,))
-        hessian = jax.jacfwd(lambda x: gradient_at(d, x))(qacc)
-        factor = jax.scipy.linalg.cho_factor(0.5 * (hessian + hessian.T))
-        qacc_dot = -jax.scipy.linalg.cho_solve(factor, g_dot)
-        # the forces follow the solution: their derivative along (d_dot, qacc_dot)
-        _, (_, qfrc_dot, efc_dot) = jax.jvp(
-            lambda data, x: _constraint_forces(model, data, x), (d, qacc), (d_dot, qacc_dot)
-        )
-        return (qacc, qfrc, efc), (qacc_dot, qfrc_dot, efc_dot)
-
-    return solution
-
-
-def solve(m, d, early_exit: bool = False, gradient: str = "implicit"):
-    """Constraint forces by MJX's Newton/CG solver with a fixed iteration budget (:func:`_iterate`).
-
-    ``gradient``: ``"implicit"`` (default): reverse and forward mode give the derivative of the
-    constraint problem's solution (:func:`_implicit_solution`), finite for any solver;
-    ``"unrolled"``: the derivative of the iterations themselves (stable for Newton on small scenes,
-    explodes for CG on large ones). The forward result is the same in both.
-    """
-    if gradient not in GRADIENTS:
-        raise ValueError(f"MJX solver: gradient must be one of {GRADIENTS}, got {gradient!r}")
-    if gradient == "unrolled":
-        ctx = _iterate(m, d, early_exit)
-        qacc, qfrc, efc = ctx.qacc, ctx.qfrc_constraint, ctx.efc_force
-    else:
-        qacc, qfrc, efc = _implicit_solution(early_exit)(m, d)
-    return d.tree_replace({"qfrc_constraint": qfrc, "qacc": qacc, "_impl.efc_force": efc})
-
-
-def forward(m, d, early_exit: bool = False, gradient: str = "implicit"):
+def forward(m, d, early_exit: bool = False):
     """``mjx.forward`` (JAX implementation) with :func:`solve` as its constraint solver."""
     from mujoco.mjx._src import forward as F
     from mujoco.mjx._src import sensor
@@ -233,17 +159,16 @@ def forward(m, d, early_exit: bool = False, gradient: str = "implicit"):
     d = F.fwd_acceleration(m, d)
     if d._impl.efc_J.size == 0:
         return d.replace(qacc=d.qacc_smooth)
-    d = solve(m, d, early_exit, gradient)
+    d = solve(m, d, early_exit)
     return sensor.sensor_acc(m, d)
 
 
-def step(m, d, early_exit: bool = False, gradient: str = "implicit"):
-    """``mjx.step`` (JAX implementation; Euler or implicitfast) with the fixed-iteration solver
-    (``gradient``: see :func:`solve`)."""
+def step(m, d, early_exit: bool = False):
+    """``mjx.step`` (JAX implementation; Euler or implicitfast) with the fixed-iteration solver."""
     from mujoco.mjx._src import forward as F
     from mujoco.mjx._src.types import IntegratorType
 
-    d = forward(m, d, early_exit, gradient)
+    d = forward(m, d, early_exit)
     if m.opt.integrator == IntegratorType.EULER:
         return F.euler(m, d)
     if m.opt.integrator == IntegratorType.IMPLICITFAST:
