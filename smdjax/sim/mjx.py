@@ -57,8 +57,6 @@ from .base import GRASP_DAMPING_RATIO, SceneSpec, SimState, SimulationError
 MAX_PARTICLES = 256
 #: Most candidate contact pairs (MJX has no broadphase: every allowed pair is evaluated).
 MAX_CONTACT_PAIRS = 4096
-#: ``solver="auto"`` uses Newton up to this many dofs and CG beyond (see :func:`solver_for`).
-AUTO_NEWTON_MAX_DOFS = 120
 #: Default contact cap (:func:`default_max_contact_points`): contacts per particle, and the least cap.
 CONTACTS_PER_PARTICLE = 1.5
 MIN_CONTACT_POINTS = 64
@@ -85,7 +83,7 @@ class MjxOptions:
 
     Attributes:
       solver: ``"newton"``, ``"cg"`` (MuJoCo constraint solver) or ``"auto"`` (:func:`solver_for`:
-        Newton up to :data:`AUTO_NEWTON_MAX_DOFS` dofs, CG beyond).
+        Newton, whose reverse-mode gradient is stable; CG's explodes on large scenes).
       solver_iterations: fixed solver iteration count (reverse mode needs it fixed).
       ls_iterations: line-search iterations per solver iteration.
       contact_solref: ``None`` to derive it from the scene (:func:`contact_solref`), else a MuJoCo ``solref``
@@ -208,16 +206,20 @@ def contact_solref(scene: SceneSpec, mass: float) -> tuple[float, float]:
 
 
 def solver_for(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
-    """The constraint solver used for ``scene``: ``options.solver`` unless it is ``"auto"``.
+    """The constraint solver used for ``scene``: ``options.solver``, ``"auto"`` meaning Newton.
 
-    ``"auto"``: Newton for at most :data:`AUTO_NEWTON_MAX_DOFS` dofs (3 per particle), CG beyond.
-    Measured on the peanuts bag (98 particles, 294 dofs, 98 contacts, 8 iterations, 2 CPU cores
-    shared with other jobs): Newton ~124 ms a substep, CG ~14 ms (Newton forms and factorises the
-    dense ``nv x nv`` Hessian each iteration; CG needs only Jacobian products).
+    Rollouts are differentiated in reverse mode through the solver's fixed iterations
+    (:mod:`smdjax.sim.mjx_solver`), so the solver must be one whose iterations have a stable
+    derivative. Newton converges in a few iterations and its backward pass contracts (gradient
+    growth ~0.9 per substep on the peanuts bag, 294 dofs); CG is not converged after 8 iterations
+    there and the derivative of its iterations grows ~3e3 per substep backwards, overflowing float32
+    within a frame (the NaN gradients of the MJX peanuts episode). CG stays available by name for
+    forward-only rollouts: it is cheaper there (~14 ms a substep against Newton's ~124 ms, measured
+    on 2 shared CPU cores: Newton factorises the dense ``nv x nv`` Hessian each iteration).
     """
     solver = options.solver.lower()
     if solver == "auto":
-        return "newton" if 3 * scene.num_particles <= AUTO_NEWTON_MAX_DOFS else "cg"
+        return "newton"
     if solver not in ("newton", "cg"):
         raise ValueError(f"MJX backend: solver must be 'newton', 'cg' or 'auto', not {options.solver!r}")
     return solver
