@@ -94,3 +94,49 @@ def test_float32_gradients_stay_finite_once_the_solver_has_converged():
     assert state.particle_q.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(d_poses))) and np.all(np.isfinite(np.asarray(d_targets)))
     assert np.abs(np.asarray(d_targets)).max() > 0.0  # the held corner does pull on the centre
+
+
+def _peanuts_scene():
+    from smdjax.tasks import get_task
+
+    instance = get_task("peanuts").build({}, 0)
+    return instance.scene, np.asarray(instance.rigid_initial_pose, np.float32)
+
+
+def test_the_default_solver_of_a_large_scene_is_newton():
+    """The peanuts bag (98 particles, 294 dofs) is solved by Newton unless CG is asked for by name."""
+    from smdjax.sim.mjx import MjxOptions, solver_for
+
+    scene, _ = _peanuts_scene()
+    assert 3 * scene.num_particles > 200
+    assert solver_for(scene) == "newton" and solver_for(scene, MjxOptions(solver="cg")) == "cg"
+
+
+#: Largest |d(sum of final heights) / d(robot A's targets)| over one frame of the resting peanuts
+#: scene: Newton gives 0.89 (measured), CG's unconverged iterations 5e9..6e10 (float32 overflows
+#: within three frames of the episode's horizons).
+BOUNDED_GRADIENT = 10.0
+EXPLODED_GRADIENT = 1e6
+
+
+@pytest.mark.slow
+def test_gradient_through_one_frame_of_the_peanuts_scene_stays_bounded():
+    """Regression: the MJX peanuts episode's NaN gradients. One frame (16 substeps) of the scene at
+    rest, float32: through CG's iterations the gradient grows ~1e10; through Newton's it is O(1).
+    (Slow: each solver compiles the 294-dof rollout's gradient for ~2-3 min on 2 CPU cores.)"""
+    from smdjax.sim import get_backend
+
+    scene, tool_pose = _peanuts_scene()
+    grasp = np.asarray(scene.grasp_indices)
+    held = np.concatenate([scene.initial_positions()[grasp], np.ones((len(grasp), 1))], -1)
+    targets = jnp.asarray(np.broadcast_to(held, (1, 2, len(grasp), 4)), jnp.float32)
+    poses = jnp.asarray(np.broadcast_to(tool_pose, (1, 2, 7)))
+
+    def largest_gradient(solver):
+        rollout = get_backend("mjx", solver=solver).make_rollout(scene, 1, 1)
+        state = rollout.initial_state()
+        grad = jax.grad(lambda t: jnp.sum(rollout(state, poses, t)[1][:, -1, :, 2]))(targets)
+        return float(np.max(np.abs(np.asarray(grad)[..., :3])))
+
+    assert largest_gradient("auto") < BOUNDED_GRADIENT
+    assert largest_gradient("cg") > EXPLODED_GRADIENT  # why "auto" is not CG
