@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from episode_costs import believed_costs
 
 import smdjax
 from smdjax import boundary, observe
@@ -102,6 +103,8 @@ def test_full_episode_behind_the_guard(monkeypatch):
         optim=OptimConfig(steps=1, replan_steps=1, restarts=2),
     )  # fmt: skip
     summary = run_episode(config).summary
+    after, no_motion = believed_costs(summary, config.optim)
+    assert after < no_motion, f"believed keypoint cost {after:.4f}, not moving: {no_motion:.4f}"
     assert {"learn", "begin", "plan", "optimise", "update", "finish"} <= set(calls)
     assert reads and not any(in_agent for _, in_agent in reads), "the truth was read on the agent side"
     assert summary["transfer_method"] == "dense"

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from episode_costs import believed_costs
 
 from smdjax import geometry
 from smdjax.errors import EpisodeError
@@ -63,6 +64,9 @@ SURFACE_TOLERANCE = 0.006
 FAST_DEFORMATION = {"kind": "pinch_drag", "move_frames": 3, "settle_frames": 6}
 
 
+NOVEL_OPTIM = OptimConfig(steps=2, replan_steps=1, restarts=2)
+
+
 @pytest.fixture(scope="module")
 def novel_episode():
     """A one-shot transfer at tiny resolution: demonstration seed 0, execution seed 3, honest defaults."""
@@ -73,7 +77,7 @@ def novel_episode():
         horizon_frames=8,
         chunk_frames=4,
         lift_frames=4,
-        optim=OptimConfig(steps=2, replan_steps=1, restarts=2),
+        optim=NOVEL_OPTIM,
     )
     return run_episode(config)
 
@@ -87,6 +91,8 @@ def test_episode_smoke_runs_all_stages_on_a_novel_instance(novel_episode):
     assert s["success"] is (s["failure_module"] is None)
     if not s["success"]:
         assert s["failure_module"] in ERROR_MODULES
+    after, no_motion = believed_costs(s, NOVEL_OPTIM)
+    assert after < no_motion, f"believed keypoint cost {after:.4f}, not moving: {no_motion:.4f}"
     # the honest defaults: dense transfer, a world the agent's model does not know
     assert s["transfer_method"] == "dense" and s["transfer_dense"]["keypoints"] == 40
     assert set(s["physics_mismatch"]) == {"stretch_stiffness", "bend_stiffness", "damping", "friction", "particle_mass"}
