@@ -21,4 +21,4 @@ def test_quickstart_notebook_executes(tmp_path):
     outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "tasks: ('book', 'hanger', 'peanuts', 'racket')" in outputs
     assert "pairs under tau" in outputs and "observation = camera" in outputs
-    assert "user rigid mesh:" in outputs
+    assert "transfer: dense" in outputs and "user rigid mesh:" in outputs
