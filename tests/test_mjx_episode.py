@@ -38,9 +38,10 @@ def test_peanuts_episode_runs_on_mjx(tmp_path):
     assert summary["backend"] == "mjx" and summary["task"] == "peanuts"
     assert isinstance(summary["success"], bool) and summary["success_reason"]
     assert summary["iterations"] == OPTIM_STEPS and summary["replans"] == 1
-    # every update used a finite gradient (float32 MJX once gave NaN after the solver converged)
+    # every update used a finite gradient (float32 MJX gave NaN after the solver converged, and
+    # through CG's iterations on this 294-dof scene: the default solver is Newton)
     assert summary["skipped_gradient_steps"] == 0
-    assert np.isfinite(summary["final_c_pos_m"]) and np.isfinite(summary["final_loss"])
+    assert np.isfinite(summary["final_c_pos_m"]) and np.isfinite(summary["optimizer_terms"]["loss"])
     scene = record.instance.scene
     traj = record.executed_trajectory
     # every executed stage (the pipeline decides which: lift, scoop, ...) plus the optimised chunk
