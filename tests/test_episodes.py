@@ -3,6 +3,7 @@ one-shot transfer to a second shape (slow: ``python -m pytest -m slow tests/test
 
 import numpy as np
 import pytest
+from episode_costs import believed_costs
 
 from smdjax.optim import OptimConfig
 from smdjax.pipeline import EpisodeConfig, run_episode
@@ -18,6 +19,15 @@ TINY = {
 FAST = {"initial_deformation": {"kind": "pinch_drag", "move_frames": 3, "settle_frames": 6}}
 
 
+TINY_OPTIM = OptimConfig(steps=2, replan_steps=1, restarts=2)
+#: Tasks whose tiny episode lowers the believed keypoint cost below not moving (measured, seed 0:
+#: peanuts 0.110 vs 0.115, racket 0.827 vs 0.883; the transfer to seed 7: 0.792 vs 0.850). In the
+#: 4-frame horizon the book's and the hanger's tool barely moves (book 0.3838 vs 0.3830, hanger
+#: 0.2371 vs 0.2369): there the cost may only not grow by more than COST_TOLERANCE.
+REDUCES_COST = ("peanuts", "racket")
+COST_TOLERANCE = 0.01
+
+
 def _tiny_episode(task: str, seed: int = 0, demo_seed: int = 0):
     config = EpisodeConfig(
         task=task,
@@ -27,7 +37,7 @@ def _tiny_episode(task: str, seed: int = 0, demo_seed: int = 0):
         horizon_frames=4,
         chunk_frames=2,
         lift_frames=3,
-        optim=OptimConfig(steps=2, replan_steps=1, restarts=2),
+        optim=TINY_OPTIM,
     )
     return run_episode(config).summary
 
@@ -43,13 +53,19 @@ def test_multistage_episode_from_observed_clouds(task):
     assert s["executed_stages"] == s["stages"], "every planned stage runs, in order"
     assert s["observation"] == "camera" and len(s["tracking"]) >= 1
     assert np.isfinite(s["final_c_pos_m"]) and np.isfinite(s["tracking_keypoint_error_mean_m"])
-    assert isinstance(s["success"], bool)
+    assert s["success"] is (s["failure_module"] is None)
     if not s["success"]:
         assert s["failure_module"] in ("plan", "sparse", "dense", "rigid_tracking", "optimization", "other")
+    after, no_motion = believed_costs(s, TINY_OPTIM)
+    print(f"{task}: believed keypoint cost {after:.4f} (no motion {no_motion:.4f}), success {s['success']}")
+    assert after < no_motion * (1.0 if task in REDUCES_COST else 1.0 + COST_TOLERANCE), (after, no_motion)
 
 
 @pytest.mark.slow
 def test_one_shot_transfer_to_a_second_shape():
     s = _tiny_episode("racket", seed=7, demo_seed=0)
-    assert s["seed"] == 7 and s["demo_seed"] == 0 and "transfer" in s
+    assert s["seed"] == 7 and s["demo_seed"] == 0 and s["transfer_method"] == "dense"
     assert s["executed_stages"] == s["stages"] and np.isfinite(s["final_c_pos_m"])
+    after, no_motion = believed_costs(s, TINY_OPTIM)
+    print(f"transfer: believed keypoint cost {after:.4f} (no motion {no_motion:.4f}), success {s['success']}")
+    assert after < no_motion, "the executed optimisation must lower the believed keypoint cost"
