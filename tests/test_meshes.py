@@ -76,6 +76,7 @@ def test_bad_meshes_are_rejected_with_clear_errors(tmp_path):
         load_mesh(path, units="inch")
 
 
+@pytest.mark.slow  # ~25 s (the cluster-box fit of a full mesh); the collision-box tests stay in the default suite
 def test_rigid_from_mesh_gives_a_rigid_spec():
     box = trimesh.creation.box((0.3, 0.2, 0.05))
     box.apply_translation((1.0, 0.5, 0.0))

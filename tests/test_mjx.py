@@ -122,6 +122,7 @@ def test_rollout_protocol_shapes_and_physics(rollout):
         rollout(state, poses[:, :-1], grasp_targets(scene))
 
 
+@pytest.mark.slow  # ~40-75 s of MJX compiles; the float32 finiteness test stays in the default suite
 def test_gradient_matches_central_differences(rollout):
     """d(loss)/d(tool height offset), loss = mean cloth z at the press frame + sphere x at the end.
 
