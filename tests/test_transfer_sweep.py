@@ -88,4 +88,4 @@ def test_sweep_runs_real_episodes_at_tiny_resolution(tmp_path):
         assert isinstance(r["success"], bool) and np.isfinite(r["final_c_pos_m"])
         assert r["success"] or r["failure_module"] in pipeline.ERROR_MODULES
         stored = json.loads((tmp_path / f"instance-{r['seed']}.json").read_text())
-        assert stored["seed"] == r["seed"] and stored["demo_seed"] == 0 and "transfer" in stored
+        assert stored["seed"] == r["seed"] and stored["demo_seed"] == 0 and "transfer_method" in stored
