@@ -162,10 +162,10 @@ def _patch_scene():
     return smd_mjx.patch_scene(resolution=3, size=0.06, height=0.012, substeps=4, frame_dt=1.0 / 60.0)
 
 
-def _tool_poses(z_offsets, num_frames: int) -> np.ndarray:
-    """``(B, F+1, 7)`` capsule poses descending onto the patch; one height offset [m] per world."""
+def _tool_poses(z_offsets, num_frames: int, z_end: float = 0.025) -> np.ndarray:
+    """``(B, F+1, 7)`` capsule poses descending from 4.5 cm to ``z_end`` [m]; one height offset [m] per world."""
     f = np.arange(num_frames + 1)
-    z = 0.045 + (0.025 - 0.045) * f / num_frames
+    z = 0.045 + (z_end - 0.045) * f / num_frames
     poses = np.zeros((len(z_offsets), num_frames + 1, 7))
     poses[..., 6] = 1.0
     poses[..., 2] = z[None] + np.asarray(z_offsets)[:, None]
@@ -185,7 +185,9 @@ def check_mjx() -> dict:
 
     num_worlds, num_frames = 8, 4
     scene = _patch_scene()
-    poses = jnp.asarray(_tool_poses(np.linspace(0.0, 0.02, num_worlds), num_frames))
+    # down to 1.8 cm: the lowest capsule (radius 1.5 cm) reaches 9 mm below the patch's rest height, the highest stays clear, so the
+    # worlds end measurably apart (2.6 mm; down to 2.5 cm they end 0.4 mm apart)
+    poses = jnp.asarray(_tool_poses(np.linspace(0.0, 0.02, num_worlds), num_frames, z_end=0.018))
     targets = jnp.asarray(_grasp(scene, num_worlds, num_frames))
     single = get_backend("mjx").make_rollout(scene, num_worlds, num_frames)
     t0 = time.perf_counter()
