@@ -296,18 +296,31 @@ class World:
 
 
 @world_only
-def make_world(task_name: str, task_config: dict, seed: int, backend, cameras, observation_seed: int = 0) -> World:
-    """The world of instance ``seed``: the task's instance, its drawn physics, its initial deformation."""
+def world_instance(task_name: str, task_config: dict | None, seed: int, backend) -> tuple:
+    """The truth of instance ``seed`` as the world simulates it: the task's instance with its drawn
+    physics (:func:`draw_physics`), :data:`WORLD_SUBSTEP_FACTOR` times the task's substeps, and its
+    initial deformation settled under that physics.
+
+    Returns:
+      ``(instance, factors)``: the :class:`~smdjax.tasks.base.TaskInstance` and parameter -> drawn factor.
+    """
     from .tasks import get_task
     from .tasks.initial_state import apply_initial_deformation
 
-    task = get_task(task_name)
-    instance = task.build(task_config, seed)
+    instance = get_task(task_name).build(task_config, seed)
     scene, factors = draw_physics(instance.scene, seed, physics_options(task_config))
     scene = dataclasses.replace(scene, substeps=scene.substeps * WORLD_SUBSTEP_FACTOR)
-    # the initial deformation settles under the instance's own physics
     instance = apply_initial_deformation(dataclasses.replace(instance, scene=scene), backend, task_config)
-    return World(task, instance, backend, cameras, observation_seed, factors)
+    return instance, factors
+
+
+@world_only
+def make_world(task_name: str, task_config: dict, seed: int, backend, cameras, observation_seed: int = 0) -> World:
+    """The world of instance ``seed`` (:func:`world_instance`), seen through ``cameras``."""
+    from .tasks import get_task
+
+    instance, factors = world_instance(task_name, task_config, seed, backend)
+    return World(get_task(task_name), instance, backend, cameras, observation_seed, factors)
 
 
 class WorldBatch:

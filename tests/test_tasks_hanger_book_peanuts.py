@@ -182,7 +182,8 @@ def test_demonstration_succeeds(name):
 
 @pytest.mark.slow
 def test_peanuts_demonstration_succeeds():
-    """Default seed with the default (pinch-and-drag) start; 18/20 seeds succeed (docs/tasks.md)."""
+    """The demonstration seed's world instance (drawn physics, world substeps, pinch-and-drag start),
+    as an episode's demonstration runs it (the rate over seeds: docs/tasks.md)."""
     from smdjax.sim import get_backend
     from smdjax.tasks import build_instance
 

@@ -53,26 +53,30 @@ __all__ = [
 
 
 def build_instance(name: str, task_config: dict | None, seed: int, backend):
-    """``task.build`` followed by the seeded random initial deformation of ``task_config``
-    (see :mod:`smdjax.tasks.initial_state`): the instance an episode starts from."""
-    from .initial_state import apply_initial_deformation
+    """The instance an episode's world starts from: ``task.build``, the instance's drawn physics, the
+    world's substeps and the seeded initial deformation of ``task_config`` (:func:`smdjax.world.world_instance`)."""
+    from ..world import world_instance
 
-    return apply_initial_deformation(get_task(name).build(task_config, seed), backend, task_config)
+    return world_instance(name, task_config, seed, backend)[0]
 
 
 def demonstration_sweep(name: str, seeds, backend, task_config: dict | None = None, progress=None) -> list[dict]:
-    """Run the scripted demonstration of task ``name`` on each seed; one record per seed:
-    ``{"seed", "success", "reason", "metrics", "initial_deformation"}`` (exceptions are recorded
-    as failures with their message, never swallowed silently)."""
+    """Run the scripted demonstration of task ``name`` on each seed's world instance (drawn physics,
+    world substeps, initial deformation: what an episode's demonstration runs on); one record per seed:
+    ``{"seed", "success", "reason", "metrics", "initial_deformation", "physics_factors"}`` (exceptions
+    are recorded as failures with their message, never swallowed silently)."""
+    from ..world import world_instance
+
     task = get_task(name)
     rows = []
     for seed in seeds:
         try:
-            inst = build_instance(name, task_config, int(seed), backend)
+            inst, factors = world_instance(name, task_config, int(seed), backend)
             report = task.demonstrate(inst, backend).success
             row = {"seed": int(seed), "success": bool(report.success), "reason": report.reason}
             row["metrics"] = report.metrics
             row["initial_deformation"] = inst.extras.get("initial_deformation")
+            row["physics_factors"] = factors
         except Exception as err:  # recorded with its type: a crash is a failure with a cause
             row = {"seed": int(seed), "success": False, "reason": f"{type(err).__name__}: {err}"}
         rows.append(row)
