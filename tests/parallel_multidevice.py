@@ -185,8 +185,8 @@ def check_mjx() -> dict:
 
     num_worlds, num_frames = 8, 4
     scene = _patch_scene()
-    # down to 1.8 cm: the lowest capsule (radius 1.5 cm) reaches 9 mm below the patch's rest height, the highest stays clear, so the
-    # worlds end measurably apart (2.6 mm; down to 2.5 cm they end 0.4 mm apart)
+    # down to 1.8 cm: the lowest capsule (radius 1.5 cm) reaches 9 mm below the patch's rest height, the
+    # highest stays clear, so the worlds end measurably apart (2.6 mm; down to 2.5 cm: 0.4 mm apart)
     poses = jnp.asarray(_tool_poses(np.linspace(0.0, 0.02, num_worlds), num_frames, z_end=0.018))
     targets = jnp.asarray(_grasp(scene, num_worlds, num_frames))
     single = get_backend("mjx").make_rollout(scene, num_worlds, num_frames)
