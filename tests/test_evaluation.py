@@ -200,9 +200,12 @@ def test_ray_fan_out_loses_only_the_killed_workers_episode(tmp_path):
     import ray.cloudpickle
 
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    methods, specs = _specs([10004, 10005], names=("ours",))
+    methods, specs = _specs([10004, 10005, 10006, 10008], names=("ours",))
     records = run_episodes(specs, methods, EpisodeStore(tmp_path), workers=2, episode_fn=fake_episode, progress=False)
     assert records[0]["summary"]["success"] is True and records[0]["worker"]["pid"] != os.getpid()
+    # every episode in a fresh worker process (a reused one would keep the compiled programs of all)
+    pids = [records[i]["worker"]["pid"] for i in (0, 2, 3)]
+    assert len(set(pids)) == 3 and records[3]["summary"]["success"] is True
     lost = records[1]["summary"]
     assert lost["success"] is False and lost["failure_module"] == "other"
     assert lost["failure"].startswith("worker lost: ") and records[1]["valid"]

@@ -344,11 +344,14 @@ def run_episodes(
     elif units:
         ray, started = _start_ray(workers, address)
         try:
+            # one worker process per task (max_calls=1): a reused worker keeps every episode's compiled
+            # programs (one Ray worker held 10 GB after 8 episodes, on a 23 GB machine)
+            options = dict(num_cpus=1, max_retries=0, max_calls=1)
             if batch > 1:
-                remote = ray.remote(num_cpus=1, max_retries=0)(execute_batch)
+                remote = ray.remote(**options)(execute_batch)
                 pending = {remote.remote(unit, batch_fn): unit for unit in units}
             else:
-                remote = ray.remote(num_cpus=1, max_retries=0)(execute)
+                remote = ray.remote(**options)(execute)
                 pending = {remote.remote(unit[0], episode_fn): unit for unit in units}
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1)
