@@ -354,7 +354,10 @@ def collision_boxes(mesh: TriangleMesh, max_boxes: int = DEFAULT_COLLISION_BOXES
     points, voxel = solid_points(mesh, seed)
     labels = _kmeans(points, INITIAL_CLUSTERS)
     clusters = {int(i): points[labels == i] for i in np.unique(labels)}
-    boxes = {i: _smallest_box(c, []) for i, c in clusters.items()}  # id -> (axes, half extents)
+    # the solid's own principal frame is a candidate for every box: a flat object's boxes then stay
+    # within its thickness where a cluster's own axes would tilt out of its plane
+    whole = _principal_axes(points)
+    boxes = {i: _smallest_box(c, [whole]) for i, c in clusters.items()}  # id -> (axes, half extents)
     heap: list = []
 
     def push_pairs(ids):
@@ -363,7 +366,8 @@ def collision_boxes(mesh: TriangleMesh, max_boxes: int = DEFAULT_COLLISION_BOXES
         for i in ids:
             nearest = alive[np.argsort(((centres - clusters[i].mean(0)) ** 2).sum(-1))[1 : MERGE_NEIGHBOURS + 1]]
             for j in (int(j) for j in nearest):
-                axes, half = _smallest_box(np.concatenate([clusters[i], clusters[j]]), [boxes[i][0], boxes[j][0]])
+                frames = [boxes[i][0], boxes[j][0], whole]
+                axes, half = _smallest_box(np.concatenate([clusters[i], clusters[j]]), frames)
                 added = _box_volume(half) - _box_volume(boxes[i][1]) - _box_volume(boxes[j][1])
                 heapq.heappush(heap, (added, min(i, j), max(i, j), _box_area(half)))
 
@@ -378,7 +382,7 @@ def collision_boxes(mesh: TriangleMesh, max_boxes: int = DEFAULT_COLLISION_BOXES
         if len(clusters) <= max_boxes and added > MERGE_SLACK_VOXELS * voxel * area:
             break
         clusters[next_id] = np.concatenate([clusters.pop(i), clusters.pop(j)])
-        boxes[next_id] = _smallest_box(clusters[next_id], [boxes.pop(i)[0], boxes.pop(j)[0]])
+        boxes[next_id] = _smallest_box(clusters[next_id], [boxes.pop(i)[0], boxes.pop(j)[0], whole])
         push_pairs([next_id])
         next_id += 1
     result = []

@@ -114,8 +114,8 @@ def _occupied(points, capsules, boxes):
 
 
 #: The collision model of the procedural racket's render mesh against the racket's own primitives
-#: (16 frame capsules, a 4 mm string bed): measured IoU 0.60 with the default 32 boxes (the four
-#: slab boxes it replaced: 0.28, a 22 mm thick head).
+#: (16 frame capsules, a 4 mm string bed): measured IoU 0.64 with the default 32 boxes (26 used;
+#: 0.60 before the solid's own frame was a candidate; the four slab boxes before them: 0.28, a 22 mm thick head).
 RACKET_COLLISION_IOU = 0.55
 
 
