@@ -124,7 +124,10 @@ def test_embed_batch_equals_single_embeddings():
     clouds = [_sheet(60, 1), _sheet(200, 2)]  # surfaces: well-defined normals
     centres = np.array([[0.0, -0.9, 0.8], [0.9, 0.0, 0.8]], np.float32)
     batch = dense.embed_batch(model, clouds, camera_centres=centres)
+    # float32 through the normals and the network: a batch and a single cloud take different CPU
+    # kernels (measured up to 1.6e-4 apart on one VM, < 1e-4 on another); padding that leaked into
+    # the real points would move them by far more (one duplicated point: 0.17, measured)
     for c, b in zip(clouds, batch):
-        np.testing.assert_allclose(dense.embed(model, c, camera_centres=centres), b, atol=1e-4)
+        np.testing.assert_allclose(dense.embed(model, c, camera_centres=centres), b, atol=5e-4)
     np.testing.assert_allclose(np.linalg.norm(batch[1], axis=1), 1.0, atol=1e-4)
     assert not np.allclose(dense.embed(model, clouds[1]), batch[1], atol=1e-3)  # the cameras matter
