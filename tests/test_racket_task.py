@@ -59,6 +59,19 @@ def test_demonstration_succeeds_and_bad_trajectories_fail(demo):
     assert not report.success and "inside" in report.reason
 
 
+def test_inside_tests_name_which_samples_fail(demo):
+    task, instance, d = demo
+    final_q, pose = d.particle_trajectory[-1], d.rigid_poses[-1]
+    tests = task.inside_tests(instance, final_q, pose)
+    assert set(tests) == {"in_outline", "covered", "above_floor"}
+    inside = np.logical_and.reduce(list(tests.values()))
+    assert inside.mean() == pytest.approx(task.success(instance, final_q, pose).metrics["inside_fraction"])
+    # a point 10 cm above the racket's origin is above the top layer; one 10 cm below, under the bag
+    probe = task.inside_tests(instance, final_q, pose, np.array([[0.0, 0.0, 0.1], [0.0, 0.0, -0.1]]))
+    assert not probe["covered"][0] and probe["above_floor"][0]
+    assert not probe["above_floor"][1] and probe["covered"][1]
+
+
 # After each correction the belief explains the 2 mm-noise clouds within this RMS distance [m].
 SURFACE_TOLERANCE = 0.006
 FAST_DEFORMATION = {"kind": "pinch_drag", "move_frames": 3, "settle_frames": 6}

@@ -312,27 +312,40 @@ class RacketTask(Task):
         return np.concatenate([closed, common.matrix_to_quat_np(rot)]).astype(np.float32)
 
     @world_only
-    def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
-        """Racket fully inside (surface samples between the layers, within the bag's outline) and aligned."""
-        cfg = instance.extras["config"]["success"]
-        tol = cfg["tolerance"]
+    def inside_tests(self, instance: TaskInstance, particle_q, rigid_pose, body_points=None) -> dict:
+        """The success check's tests per racket sample: name -> ``(N,)`` bool, True where it passes.
+
+        ``in_outline`` (within the bag's outline in x and y), ``covered`` (the top layer's particle
+        nearest in the plane is above it) and ``above_floor`` (the bottom layer's nearest is below it),
+        each with the ``success.tolerance`` slack, in the bag frame of ``particle_q (P, 3)`` [m].
+        ``body_points (N, 3)`` [m] in the racket's body frame default to its ``surface_points``.
+        """
+        tol = instance.extras["config"]["success"]["tolerance"]
         q = np.asarray(particle_q)
-        frame = jnp.asarray(self.deformable_frame(q, instance))
-        inv = geometry.pose_inverse(frame)
-        pts_world = geometry.transform_points(jnp.asarray(rigid_pose), jnp.asarray(instance.scene.rigid.surface_points))
+        inv = geometry.pose_inverse(jnp.asarray(self.deformable_frame(q, instance)))
+        body = instance.scene.rigid.surface_points if body_points is None else body_points
+        pts_world = geometry.transform_points(jnp.asarray(rigid_pose), jnp.asarray(body))
         pts = np.asarray(geometry.transform_points(inv, pts_world))
         local_q = np.asarray(geometry.transform_points(inv, jnp.asarray(q)))
         open_x = local_q[instance.regions["opening_bottom"], 0].mean()
         half_w = 0.5 * instance.params["bag_width"]
-        in_outline = (pts[:, 0] >= -tol) & (pts[:, 0] <= open_x + tol) & (np.abs(pts[:, 1]) <= half_w + tol)
         top = local_q[instance.regions["top"]]
-        d2 = ((pts[:, None, :2] - top[None, :, :2]) ** 2).sum(-1)
-        covered = top[np.argmin(d2, axis=1), 2] >= pts[:, 2] - tol
         bottom = local_q[instance.regions["bottom"]]
-        d2b = ((pts[:, None, :2] - bottom[None, :, :2]) ** 2).sum(-1)
-        above_floor = bottom[np.argmin(d2b, axis=1), 2] <= pts[:, 2] + tol
-        inside = in_outline & covered & above_floor
-        fraction = float(inside.mean())
+        nearest_top = top[np.argmin(((pts[:, None, :2] - top[None, :, :2]) ** 2).sum(-1), axis=1)]
+        nearest_bottom = bottom[np.argmin(((pts[:, None, :2] - bottom[None, :, :2]) ** 2).sum(-1), axis=1)]
+        return {
+            "in_outline": (pts[:, 0] >= -tol) & (pts[:, 0] <= open_x + tol) & (np.abs(pts[:, 1]) <= half_w + tol),
+            "covered": nearest_top[:, 2] >= pts[:, 2] - tol,
+            "above_floor": nearest_bottom[:, 2] <= pts[:, 2] + tol,
+        }
+
+    @world_only
+    def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
+        """Racket fully inside (surface samples between the layers, within the bag's outline) and aligned."""
+        cfg = instance.extras["config"]["success"]
+        q = np.asarray(particle_q)
+        frame = jnp.asarray(self.deformable_frame(q, instance))
+        fraction = float(np.logical_and.reduce(list(self.inside_tests(instance, q, rigid_pose).values())).mean())
 
         rot = np.asarray(geometry.quat_to_matrix(jnp.asarray(rigid_pose[3:])))
         frame_rot = np.asarray(geometry.quat_to_matrix(frame[3:]))
