@@ -17,16 +17,7 @@ EVAL_TASKS=${EVAL_TASKS:-"book peanuts"}
 SEEDS=${SEEDS:-"$(seq 10000 10019)"}
 SLOTS=${SLOTS:-13}
 JOBS=${JOBS:-"$(for s in $SEEDS; do for t in $EVAL_TASKS; do echo "$t $s"; done; done)"}   # lines "task seed"
-export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/pkg:/tmp/site
-if [ ! -f /tmp/setup.done ]; then
-  (cd /tmp/p && cat part00 part01 part02 > bundle.tar)
-  sha256sum /tmp/p/bundle.tar | tee $OUT/bundle_sha.txt
-  grep -q "$(cat .gpu-e4/bundle.sha)" $OUT/bundle_sha.txt || { echo "bundle checksum mismatch"; exit 3; }
-  mkdir -p /tmp/b /tmp/site && tar xf /tmp/p/bundle.tar -C /tmp/b
-  for w in /tmp/b/*.whl .gpu-e4/*.whl; do python -m zipfile -e "$w" /tmp/site; done
-  mkdir -p /tmp/pkg && cp -r smdjax /tmp/pkg/ && cp -r kernels /tmp/pkg/smdjax/kernels && cp -r scenes /tmp/pkg/smdjax/scenes
-  touch /tmp/setup.done
-fi
+. docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine
 mkdir -p $OUT/logs /tmp/eval /tmp/gpu
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; lscpu | grep -E "Model name|^CPU\(s\)"
   python -c "import sys, jax, warp, newton, flax; print(sys.version.split()[0], 'jax', jax.__version__, 'warp', warp.__version__, 'newton', newton.__version__, 'flax', flax.__version__, jax.devices())"; } > $OUT/machine.txt 2>&1
