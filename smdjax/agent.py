@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry, geometry_np, perception, sparse, tracking
+from . import costs, geometry, geometry_np, perception, sparse, tracking
 from .boundary import agent_side
 from .interface import Command, DemoRecord, Percept, driving_fingers, pinch
 from .optim import KeypointProblem, OptimConfig, get_optimizer, stage_loss
@@ -43,6 +43,7 @@ from .tasks import get_task
 
 TRANSFER_METHODS = ("dense", "template")
 SPARSE_SELECTIONS = ("c_sparse", "generic", "dense_all")
+DIRECTIONAL_TARGETS = ("parallel", "demonstration")
 
 #: What :meth:`Agent.learn` keeps for the episode (see :meth:`Agent.adopt`).
 LEARNED = ("cameras", "demo_tool_poses", "demo_percepts", "lesson_tool_cloud", "lesson")
@@ -77,6 +78,9 @@ class AgentConfig:
         paper's mutual nearest neighbours closer than tau), ``"generic"`` (pairs by generic-feature
         similarity, the ablation without C_sparse) or ``"dense_all"`` (every rigid keypoint with its
         nearest deformable one closer than tau, the fully dense baseline); see :mod:`smdjax.evaluation.baselines`.
+      directional_target: ``"parallel"`` (the paper's c_ori: the two keypoint planes parallel) or
+        ``"demonstration"`` (the planes in their relative orientation at the demonstration's end);
+        see :mod:`smdjax.costs`.
     """
 
     task: str = "racket"
@@ -95,6 +99,7 @@ class AgentConfig:
     dense_checkpoint: str | None = None
     observation_seed: int = 0
     sparse_selection: str = "c_sparse"
+    directional_target: str = "parallel"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -287,6 +292,10 @@ class Agent:
             raise ValueError(f"demo.transfer must be one of {TRANSFER_METHODS}, got {config.transfer!r}")
         if config.sparse_selection not in SPARSE_SELECTIONS:
             raise ValueError(f"sparse.selection must be one of {SPARSE_SELECTIONS}, got {config.sparse_selection!r}")
+        if config.directional_target not in DIRECTIONAL_TARGETS:
+            raise ValueError(
+                f"sparse.directional_target must be one of {DIRECTIONAL_TARGETS}, got {config.directional_target!r}"
+            )
         self.config = config
         self.task = get_task(config.task)
         self.backend = backend
@@ -594,11 +603,10 @@ class Agent:
         rigid_rows = np.array([r for r, _ in stage.pairs], np.int32)
         deform_rows = np.array([d - num_rigid for _, d in stage.pairs], np.int32)
         same = np.array_equal(rigid_rows, corr.rigid_indices) and np.array_equal(deform_rows, corr.deformable_indices)
-        if same:
-            plane_order = corr.plane_order
-        else:  # another set of pairs than C_sparse: its own best plane triple in the demonstration
-            kr = geometry_np.transform_points(self.lesson.final_tool_pose, self.lesson.rigid_keypoints)[rigid_rows]
-            plane_order = sparse.best_plane_triple(kr, self.lesson.skeleton_final[deform_rows])
+        kr = geometry_np.transform_points(self.lesson.final_tool_pose, self.lesson.rigid_keypoints)[rigid_rows]
+        kd = self.lesson.skeleton_final[deform_rows]
+        # another set of pairs than C_sparse: its own best plane triple in the demonstration
+        plane_order = corr.plane_order if same else sparse.best_plane_triple(kr, kd)
         rigid_pairs = self.rigid_keypoints[rigid_rows]
         return KeypointProblem(
             rigid_body_points=rigid_pairs.astype(np.float32),
@@ -606,7 +614,22 @@ class Agent:
             deformable_offsets=np.zeros_like(rigid_pairs, np.float32),
             plane_order=np.asarray(plane_order, np.int32),
             table_points=self.rigid_keypoints.astype(np.float32),
+            plane_target=self.plane_target(kr[plane_order], kd[plane_order]),
         )
+
+    def sparse_plane_target(self) -> np.ndarray | None:
+        """:meth:`plane_target` of C_sparse's plane triple."""
+        lesson = self.lesson
+        corr, order = lesson.correspondences, lesson.correspondences.plane_order
+        kr = geometry_np.transform_points(lesson.final_tool_pose, lesson.rigid_keypoints)[corr.rigid_indices]
+        return self.plane_target(kr[order], lesson.skeleton_final[corr.deformable_indices][order])
+
+    def plane_target(self, rigid_plane: np.ndarray, deformable_plane: np.ndarray) -> np.ndarray | None:
+        """The directional target of ``sparse.directional_target`` for the ``(3, 3)`` plane keypoints [m]
+        of the demonstration's final state: None (parallel planes) or their relative orientation."""
+        if self.config.directional_target == "parallel":
+            return None
+        return costs.demonstration_plane_target(rigid_plane, deformable_plane)
 
     def _initial_waypoints(self, problem: KeypointProblem, pose: np.ndarray) -> np.ndarray:
         """The first guess of the waypoints: all at the current pose (``stay``), or along the geodesic

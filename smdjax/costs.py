@@ -4,6 +4,14 @@
 * Directional: ``c_ori = arccos(n_r . n_d)`` [rad], with ``n = (k2 - k1) x (k3 - k1) / |...|`` on each
   object for the three plane keypoints.
 
+Directional target (an option beyond the paper): the paper's ``c_ori`` is zero when the two planes
+are parallel, but in a demonstration they rarely are (the rigid keypoints' plane is 2-15 deg off
+the deformable keypoints' in the four tasks' demonstrations), so minimising it turns the tool away
+from the demonstrated relative orientation. With a ``plane_target`` ``u (3,)``, the rigid normal's
+coordinates in the deformable triangle's frame (:func:`smdjax.geometry.plane_frame`) at the
+demonstration's end (:func:`demonstration_plane_target`), the cost is the angle between ``n_r`` and
+``F_d u``: zero in the demonstrated relative orientation. ``u = (0, 0, 1)`` is the paper's cost.
+
 Numerics (both values equal the paper's equations up to O(eps)):
 
 * distances use ``safe_norm`` so the gradient is finite (zero) at zero distance;
@@ -25,6 +33,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import geometry
 
@@ -70,16 +79,46 @@ def orientation_confidence(rigid_plane: jax.Array, deformable_plane: jax.Array) 
     return x * x * (3.0 - 2.0 * x)
 
 
-@jax.jit
-def orientation_angle(rigid_plane: jax.Array, deformable_plane: jax.Array) -> jax.Array:
-    """Raw ``arccos(n_r . n_d)`` [rad] for ``(3, 3)`` plane keypoints (rows k1, k2, k3)."""
-    return _angle_between_normals(geometry.plane_normal(*rigid_plane), geometry.plane_normal(*deformable_plane))
+def _target_normal(deformable_plane: jax.Array, plane_target: jax.Array | None) -> jax.Array:
+    """The normal ``(3,)`` the rigid plane's should match: ``n_d`` (paper) or ``F_d u`` (module docstring)."""
+    if plane_target is None:
+        return geometry.plane_normal(*deformable_plane)
+    return geometry.plane_frame(*deformable_plane) @ plane_target
 
 
 @jax.jit
-def orientation_cost(rigid_plane: jax.Array, deformable_plane: jax.Array) -> jax.Array:
+def orientation_angle(
+    rigid_plane: jax.Array, deformable_plane: jax.Array, plane_target: jax.Array | None = None
+) -> jax.Array:
+    """Raw ``arccos(n_r . n_d)`` [rad] for ``(3, 3)`` plane keypoints (rows k1, k2, k3); with
+    ``plane_target (3,)`` the angle to ``F_d u`` instead (module docstring)."""
+    return _angle_between_normals(geometry.plane_normal(*rigid_plane), _target_normal(deformable_plane, plane_target))
+
+
+@jax.jit
+def orientation_cost(
+    rigid_plane: jax.Array, deformable_plane: jax.Array, plane_target: jax.Array | None = None
+) -> jax.Array:
     """c_ori [rad] with the near-collinear fade-out (module docstring)."""
-    return orientation_angle(rigid_plane, deformable_plane) * orientation_confidence(rigid_plane, deformable_plane)
+    angle = orientation_angle(rigid_plane, deformable_plane, plane_target)
+    return angle * orientation_confidence(rigid_plane, deformable_plane)
+
+
+def demonstration_plane_target(rigid_plane: np.ndarray, deformable_plane: np.ndarray) -> np.ndarray:
+    """``u (3,)``: the unit rigid normal in the deformable triangle's frame, for ``(3, 3)`` plane
+    keypoints [m] of the demonstration's final state (module docstring).
+
+    Raises:
+      ValueError: either triangle is collinear (no plane, so no relative orientation to keep).
+    """
+    rigid_plane, deformable_plane = (np.asarray(x, np.float64) for x in (rigid_plane, deformable_plane))
+    quality = min(float(geometry.triangle_quality(*jnp.asarray(p))) for p in (rigid_plane, deformable_plane))
+    if not quality > 0.0:
+        raise ValueError("demonstration_plane_target needs two non-collinear triangles (3, 3) [m]")
+    n_r = np.asarray(geometry.plane_normal(*jnp.asarray(rigid_plane)), np.float64)
+    frame = np.asarray(geometry.plane_frame(*jnp.asarray(deformable_plane)), np.float64)
+    u = frame.T @ n_r
+    return (u / np.linalg.norm(u)).astype(np.float32)
 
 
 @jax.jit
@@ -89,14 +128,16 @@ def keypoint_cost(
     plane_order: jax.Array,
     w_pos: float | jax.Array = 1.0,
     w_ori: float | jax.Array = 0.1,
+    plane_target: jax.Array | None = None,
 ) -> tuple[jax.Array, dict]:
-    """``w_pos c_pos + w_ori c_ori`` for ``(N_s, 3)`` keypoint pairs; ``plane_order (3,)`` picks the plane triple.
+    """``w_pos c_pos + w_ori c_ori`` for ``(N_s, 3)`` keypoint pairs; ``plane_order (3,)`` picks the plane
+    triple; ``plane_target (3,)``: the directional target (module docstring; None: the paper's).
 
     Returns ``(cost, {"c_pos": [m], "c_ori": [rad], "ori_confidence": []})``.
     """
     c_pos = position_cost(rigid_keypoints, deformable_keypoints)
     rp, dp = rigid_keypoints[plane_order], deformable_keypoints[plane_order]
-    c_ori = orientation_cost(rp, dp)
+    c_ori = orientation_cost(rp, dp, plane_target)
     return w_pos * c_pos + w_ori * c_ori, {
         "c_pos": c_pos,
         "c_ori": c_ori,

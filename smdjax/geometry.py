@@ -324,6 +324,20 @@ def plane_normal(p1: jax.Array, p2: jax.Array, p3: jax.Array) -> jax.Array:
     return jnp.where(collinear[..., None], 0.0, c * inv_norm[..., None])
 
 
+def plane_frame(p1: jax.Array, p2: jax.Array, p3: jax.Array) -> jax.Array:
+    """Orthonormal frame ``(..., 3, 3)`` of a triangle, columns ``(e1, e2, e3)``: ``e1`` along p1->p2,
+    ``e3`` the :func:`plane_normal`, ``e2 = e3 x e1``. The zero matrix for collinear points (as
+    :func:`plane_normal`), so a vector expressed in it vanishes instead of turning NaN."""
+    e3 = plane_normal(p1, p2, p3)
+    d = p2 - p1
+    d_sq = jnp.sum(d * d, axis=-1)
+    flat = jnp.all(e3 == 0.0, axis=-1)
+    # Double `where` for the same reason as in plane_normal: no NaN reaches the gradient.
+    e1 = jnp.where(flat[..., None], 0.0, d * jax.lax.rsqrt(jnp.where(flat, 1.0, d_sq))[..., None])
+    e2 = jnp.cross(e3, e1)
+    return jnp.stack([e1, e2, e3], axis=-1)
+
+
 def triangle_quality(p1: jax.Array, p2: jax.Array, p3: jax.Array) -> jax.Array:
     """Scale-free shape quality in ``[0, 1]``: 1 for equilateral, 0 for collinear points.
 

@@ -66,6 +66,7 @@ class EpisodeConfig:
     transfer: str = "dense"  # "dense" | "template"; unused when seed == demo_seed (the same object)
     dense_checkpoint: str | None = None
     sparse_selection: str = "c_sparse"  # "c_sparse" | "generic" | "dense_all" (see smdjax.agent.AgentConfig)
+    directional_target: str = "parallel"  # "parallel" | "demonstration" (see smdjax.agent.AgentConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
 
 
@@ -269,6 +270,7 @@ def score(ep: Episode, wall_start: float) -> EpisodeRecord:
     s["switches"] = {
         "optim.method": ep.config.optim.method,
         "sparse.selection": ep.config.sparse_selection,
+        "sparse.directional_target": ep.config.directional_target,
         "observation.tracker.keypoints": ep.config.tracker.keypoints,
     }
     s["observer_time_s"] = report["observer_time_s"]
@@ -314,7 +316,9 @@ def _final_costs(ep: Episode) -> tuple[float, float]:
     rk = geometry.transform_points(jnp.asarray(last["tool_pose"], jnp.float32), jnp.asarray(last["rigid_body"]))
     dk = jnp.asarray(last["deformable"], jnp.float32)
     c_pos = float(costs.position_cost(rk, dk))
-    c_ori = float(costs.orientation_angle(rk[corr.plane_order], dk[corr.plane_order]))
+    target = agent.sparse_plane_target()
+    target = None if target is None else jnp.asarray(target)
+    c_ori = float(costs.orientation_angle(rk[corr.plane_order], dk[corr.plane_order], target))
     return c_pos, float(np.degrees(c_ori))
 
 

@@ -78,6 +78,7 @@ def episode_config(cfg) -> EpisodeConfig:
         tau=sparse.get("tau", 0.05),
         num_pairs=sparse.get("num_pairs", 4),
         sparse_selection=sparse.get("selection", "c_sparse"),
+        directional_target=sparse.get("directional_target", "parallel"),
         horizon_frames=loop.get("horizon_frames", 30),
         chunk_frames=loop.get("chunk_frames", 15),
         lift_frames=loop.get("lift_frames", 10),

@@ -126,6 +126,8 @@ class KeypointProblem:
         (observed minus model position at the start; zero in privileged mode).
       plane_order: ``(3,)`` int32 triple spanning the directional planes.
       table_points: ``(M, 3)`` [m] rigid body-frame points kept above the table.
+      plane_target: ``(3,)`` the directional target of :func:`smdjax.costs.keypoint_cost`, or None (the
+        paper's parallel planes).
     """
 
     rigid_body_points: np.ndarray
@@ -133,6 +135,7 @@ class KeypointProblem:
     deformable_offsets: np.ndarray
     plane_order: np.ndarray
     table_points: np.ndarray
+    plane_target: np.ndarray | None = None
 
 
 def waypoint_frames(num_frames: int, num_waypoints: int) -> np.ndarray:
@@ -196,7 +199,8 @@ def trajectory_loss(
     deform_kp = final_q[:, problem.deformable_particles] + problem.deformable_offsets
 
     def per_world(rk, dk):
-        return costs.keypoint_cost(rk, dk, jnp.asarray(problem.plane_order), config.w_pos, config.w_ori)
+        order = jnp.asarray(problem.plane_order)
+        return costs.keypoint_cost(rk, dk, order, config.w_pos, config.w_ori, problem.plane_target)
 
     cost, terms = jax.vmap(per_world)(rigid_kp, deform_kp)
     steps = jnp.diff(jnp.concatenate([jnp.zeros_like(deltas[:, :1]), deltas], axis=1), axis=1)

@@ -345,7 +345,8 @@ class RacketTask(Task):
         cfg = instance.extras["config"]["success"]
         q = np.asarray(particle_q)
         frame = jnp.asarray(self.deformable_frame(q, instance))
-        fraction = float(np.logical_and.reduce(list(self.inside_tests(instance, q, rigid_pose).values())).mean())
+        tests = self.inside_tests(instance, q, rigid_pose)
+        fraction = float(np.logical_and.reduce(list(tests.values())).mean())
 
         rot = np.asarray(geometry.quat_to_matrix(jnp.asarray(rigid_pose[3:])))
         frame_rot = np.asarray(geometry.quat_to_matrix(frame[3:]))
@@ -368,5 +369,7 @@ class RacketTask(Task):
                 "inside_fraction": fraction,
                 "axis_angle_deg": float(axis_angle),
                 "face_angle_deg": float(face_angle),
+                # which of the inside tests the samples fail (a sample may fail several)
+                **{f"failing_{name}_fraction": float(1.0 - passed.mean()) for name, passed in tests.items()},
             },
         )
