@@ -22,7 +22,7 @@ from __future__ import annotations
 import warp as wp
 
 CAPSULE_ROW = 7  # ax ay az bx by bz radius
-BOX_ROW = 10  # cx cy cz qx qy qz qw hx hy hz
+BOX_ROW = 11  # cx cy cz qx qy qz qw hx hy hz r (r: rounding radius of the edges along the box's x axis)
 
 
 @wp.func
@@ -76,6 +76,42 @@ def box_distance(x: wp.vec3, center: wp.vec3, rot: wp.quat, half: wp.vec3):
             n_local = wp.vec3(0.0, wp.sign(local[1]), 0.0)
         else:
             n_local = wp.vec3(0.0, 0.0, wp.sign(local[2]))
+    return dist, wp.quat_rotate(rot, n_local)
+
+
+@wp.func
+def rounded_box_distance(x: wp.vec3, center: wp.vec3, rot: wp.quat, half: wp.vec3, rounding: float):
+    """Signed distance of point x to a box whose four edges along its own x axis are rounded by
+    ``rounding`` (its cross-section a rounded rectangle, its ends flat: a tube's box becomes the
+    tube), and the outward normal (body frame). ``rounding == 0`` is :func:`box_distance`."""
+    if rounding <= 0.0:
+        return box_distance(x, center, rot, half)
+    local = wp.quat_rotate_inv(rot, x - center)
+    # the cross-section (y, z): a rectangle of half sides half.yz rounded by `rounding`
+    qy = wp.abs(local[1]) - (half[1] - rounding)
+    qz = wp.abs(local[2]) - (half[2] - rounding)
+    oy = wp.max(qy, 0.0)
+    oz = wp.max(qz, 0.0)
+    o_len = wp.sqrt(oy * oy + oz * oz)
+    d_section = o_len + wp.min(wp.max(qy, qz), 0.0) - rounding
+    n_section = wp.vec3(0.0, 0.0, wp.sign(local[2]))
+    if o_len > 1.0e-9:
+        n_section = wp.vec3(0.0, wp.sign(local[1]) * oy / o_len, wp.sign(local[2]) * oz / o_len)
+    elif qy > qz:
+        n_section = wp.vec3(0.0, wp.sign(local[1]), 0.0)
+    # extruded along x between the flat ends |x| = half.x
+    d_end = wp.abs(local[0]) - half[0]
+    n_end = wp.vec3(wp.sign(local[0]), 0.0, 0.0)
+    dist = 0.0
+    n_local = n_section
+    if d_section > 0.0 and d_end > 0.0:
+        dist = wp.sqrt(d_section * d_section + d_end * d_end)
+        n_local = (n_section * d_section + n_end * d_end) / dist
+    elif d_end > d_section:
+        dist = d_end
+        n_local = n_end
+    else:
+        dist = d_section
     return dist, wp.quat_rotate(rot, n_local)
 
 
@@ -219,7 +255,8 @@ def box_contact(
     contact: wp.array[wp.vec4],
     particle_f: wp.array[wp.vec3],
 ):
-    """Penalty contact between particles and one box of their world's kinematic body (per thread pair)."""
+    """Penalty contact between particles and one box (edges along its x axis possibly rounded,
+    :func:`rounded_box_distance`) of their world's kinematic body (per thread pair)."""
     tid, i = wp.tid()
     world = tid / particles_per_world
     radius = particle_radius[tid]
@@ -232,7 +269,7 @@ def box_contact(
     center = wp.vec3(boxes[k, 0], boxes[k, 1], boxes[k, 2])
     q = wp.quat(boxes[k, 3], boxes[k, 4], boxes[k, 5], boxes[k, 6])
     half = wp.vec3(boxes[k, 7], boxes[k, 8], boxes[k, 9])
-    dist, n_body = box_distance(x_body, center, q, half)
+    dist, n_body = rounded_box_distance(x_body, center, q, half, boxes[k, 10])
     add_rigid_contact(
         particle_f,
         tid,

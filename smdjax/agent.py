@@ -44,6 +44,7 @@ from .tasks import get_task
 TRANSFER_METHODS = ("dense", "template")
 SPARSE_SELECTIONS = ("c_sparse", "generic", "dense_all")
 DIRECTIONAL_TARGETS = ("parallel", "demonstration")
+POSITIONAL_TARGETS = ("zero", "demonstration")
 
 #: What :meth:`Agent.learn` keeps for the episode (see :meth:`Agent.adopt`).
 LEARNED = ("cameras", "demo_tool_poses", "demo_percepts", "lesson_tool_cloud", "lesson")
@@ -81,6 +82,8 @@ class AgentConfig:
       directional_target: ``"parallel"`` (the paper's c_ori: the two keypoint planes parallel) or
         ``"demonstration"`` (the planes in their relative orientation at the demonstration's end);
         see :mod:`smdjax.costs`.
+      positional_target: ``"zero"`` (the paper's c_pos: each rigid keypoint onto its deformable one) or
+        ``"demonstration"`` (each pair at its offset at the demonstration's end); see :mod:`smdjax.costs`.
     """
 
     task: str = "racket"
@@ -100,6 +103,7 @@ class AgentConfig:
     observation_seed: int = 0
     sparse_selection: str = "c_sparse"
     directional_target: str = "parallel"
+    positional_target: str = "zero"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -295,6 +299,10 @@ class Agent:
         if config.directional_target not in DIRECTIONAL_TARGETS:
             raise ValueError(
                 f"sparse.directional_target must be one of {DIRECTIONAL_TARGETS}, got {config.directional_target!r}"
+            )
+        if config.positional_target not in POSITIONAL_TARGETS:
+            raise ValueError(
+                f"sparse.positional_target must be one of {POSITIONAL_TARGETS}, got {config.positional_target!r}"
             )
         self.config = config
         self.task = get_task(config.task)
@@ -615,14 +623,23 @@ class Agent:
             plane_order=np.asarray(plane_order, np.int32),
             table_points=self.rigid_keypoints.astype(np.float32),
             plane_target=self.plane_target(kr[plane_order], kd[plane_order]),
+            pair_offsets=self.pair_offsets(kr, kd, plane_order),
         )
 
-    def sparse_plane_target(self) -> np.ndarray | None:
-        """:meth:`plane_target` of C_sparse's plane triple."""
+    def pair_offsets(self, rigid: np.ndarray, deformable: np.ndarray, plane_order) -> np.ndarray | None:
+        """The positional target of ``sparse.positional_target`` for ``(N_s, 3)`` keypoint pairs [m] of the
+        demonstration's final state: None (coinciding keypoints) or their offsets there."""
+        if self.config.positional_target == "zero":
+            return None
+        return costs.demonstration_pair_offsets(rigid, deformable, plane_order)
+
+    def sparse_targets(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """:meth:`plane_target` and :meth:`pair_offsets` of C_sparse."""
         lesson = self.lesson
         corr, order = lesson.correspondences, lesson.correspondences.plane_order
         kr = geometry_np.transform_points(lesson.final_tool_pose, lesson.rigid_keypoints)[corr.rigid_indices]
-        return self.plane_target(kr[order], lesson.skeleton_final[corr.deformable_indices][order])
+        kd = lesson.skeleton_final[corr.deformable_indices]
+        return self.plane_target(kr[order], kd[order]), self.pair_offsets(kr, kd, order)
 
     def plane_target(self, rigid_plane: np.ndarray, deformable_plane: np.ndarray) -> np.ndarray | None:
         """The directional target of ``sparse.directional_target`` for the ``(3, 3)`` plane keypoints [m]

@@ -12,6 +12,13 @@ coordinates in the deformable triangle's frame (:func:`smdjax.geometry.plane_fra
 demonstration's end (:func:`demonstration_plane_target`), the cost is the angle between ``n_r`` and
 ``F_d u``: zero in the demonstrated relative orientation. ``u = (0, 0, 1)`` is the paper's cost.
 
+Positional target (the same idea for ``c_pos``): the paper's ``c_pos`` pulls each rigid keypoint onto
+its deformable one, though in a demonstration the pairs are up to ``tau`` apart, and pairs on
+opposite sides of the tool (a racket between a bag's two layers) pull it in opposite directions.
+With ``pair_offsets`` ``o (N_s, 3)``, each pair's demonstrated offset ``k_r - k_d`` in the deformable
+triangle's frame (:func:`demonstration_pair_offsets`), ``c_pos`` is the mean distance of ``k_r`` to
+``k_d + F_d o``: zero in the demonstrated relative position.
+
 Numerics (both values equal the paper's equations up to O(eps)):
 
 * distances use ``safe_norm`` so the gradient is finite (zero) at zero distance;
@@ -104,6 +111,23 @@ def orientation_cost(
     return angle * orientation_confidence(rigid_plane, deformable_plane)
 
 
+def demonstration_pair_offsets(
+    rigid_keypoints: np.ndarray, deformable_keypoints: np.ndarray, plane_order: np.ndarray
+) -> np.ndarray:
+    """``o (N_s, 3)`` [m]: each pair's ``k_r - k_d`` in the frame of the deformable plane triple
+    ``plane_order (3,)``, for ``(N_s, 3)`` keypoints [m] of the demonstration's final state (module docstring).
+
+    Raises:
+      ValueError: the deformable plane triple is collinear.
+    """
+    kr, kd = np.asarray(rigid_keypoints, np.float64), np.asarray(deformable_keypoints, np.float64)
+    plane = kd[np.asarray(plane_order)]
+    if not float(geometry.triangle_quality(*jnp.asarray(plane))) > 0.0:
+        raise ValueError("demonstration_pair_offsets needs a non-collinear deformable plane triple (3, 3) [m]")
+    frame = np.asarray(geometry.plane_frame(*jnp.asarray(plane)), np.float64)
+    return ((kr - kd) @ frame).astype(np.float32)
+
+
 def demonstration_plane_target(rigid_plane: np.ndarray, deformable_plane: np.ndarray) -> np.ndarray:
     """``u (3,)``: the unit rigid normal in the deformable triangle's frame, for ``(3, 3)`` plane
     keypoints [m] of the demonstration's final state (module docstring).
@@ -129,14 +153,19 @@ def keypoint_cost(
     w_pos: float | jax.Array = 1.0,
     w_ori: float | jax.Array = 0.1,
     plane_target: jax.Array | None = None,
+    pair_offsets: jax.Array | None = None,
 ) -> tuple[jax.Array, dict]:
     """``w_pos c_pos + w_ori c_ori`` for ``(N_s, 3)`` keypoint pairs; ``plane_order (3,)`` picks the plane
-    triple; ``plane_target (3,)``: the directional target (module docstring; None: the paper's).
+    triple; ``plane_target (3,)`` and ``pair_offsets (N_s, 3)`` [m]: the directional and positional
+    targets (module docstring; None: the paper's).
 
     Returns ``(cost, {"c_pos": [m], "c_ori": [rad], "ori_confidence": []})``.
     """
-    c_pos = position_cost(rigid_keypoints, deformable_keypoints)
     rp, dp = rigid_keypoints[plane_order], deformable_keypoints[plane_order]
+    targets = deformable_keypoints
+    if pair_offsets is not None:
+        targets = deformable_keypoints + pair_offsets @ geometry.plane_frame(*dp).T
+    c_pos = position_cost(rigid_keypoints, targets)
     c_ori = orientation_cost(rp, dp, plane_target)
     return w_pos * c_pos + w_ori * c_ori, {
         "c_pos": c_pos,

@@ -335,9 +335,13 @@ def _kmeans(points: np.ndarray, k: int, iterations: int = 8) -> np.ndarray:
     return labels
 
 
-def collision_boxes(mesh: TriangleMesh, max_boxes: int = DEFAULT_COLLISION_BOXES, seed: int = 0) -> np.ndarray:
+def collision_boxes(
+    mesh: TriangleMesh, max_boxes: int = DEFAULT_COLLISION_BOXES, seed: int = 0, rounded: bool = False
+) -> np.ndarray:
     """Oriented boxes ``(K, 10)`` (centre [m], quaternion xyzw, half extents [m]) approximating the
-    solid of ``mesh``, ``K <= max_boxes``.
+    solid of ``mesh``, ``K <= max_boxes``, each with its longest side along its own x axis;
+    ``rounded``: ``(K, 11)``, each row with the rounding radius [m] of its edges along x appended (the
+    largest that keeps the box's points inside, :func:`_largest_rounding`).
 
     The solid (:func:`solid_points`) is cut into :data:`INITIAL_CLUSTERS` small clusters (k-means),
     each with its tight principal-frame box; then, bottom-up, the pair of neighbouring clusters whose
@@ -389,8 +393,34 @@ def collision_boxes(mesh: TriangleMesh, max_boxes: int = DEFAULT_COLLISION_BOXES
     for i in sorted(clusters):
         axes, half = boxes[i]
         centre = _oriented_box(clusters[i], axes)[0]
-        result.append(np.concatenate([centre, matrix_to_quat_np(axes), half]))
-    return np.asarray(result, np.float64)
+        # the longest side first (local x: the axis the rounded edges run along), right-handed
+        order = np.argsort(-half, kind="stable")
+        axes, half = axes[:, order], half[order]
+        axes[:, 2] *= np.sign(np.linalg.det(axes))
+        rounding = _largest_rounding(clusters[i] @ axes - centre @ axes, half, ROUNDING_TOLERANCE_VOXELS * voxel)
+        result.append(np.concatenate([centre, matrix_to_quat_np(axes), half, [rounding]]))
+    rows = np.asarray(result, np.float64)
+    return rows if rounded else rows[:, :10]
+
+
+#: Rounding radii tried for a collision box, as fractions of its smallest half extent, and how far
+#: [voxels] a point of the box's solid may end outside the rounded box.
+ROUNDING_STEPS = 8
+ROUNDING_TOLERANCE_VOXELS = 0.25
+
+
+def _largest_rounding(local: np.ndarray, half: np.ndarray, tolerance: float) -> float:
+    """The largest rounding radius [m] of the box's edges along its x axis (a multiple of
+    ``min(half[1:]) / ROUNDING_STEPS``) at which every point of ``local (N, 3)`` [m] (box frame,
+    centred) stays within ``tolerance`` [m] of the rounded box: a tube's box becomes the tube, a
+    block keeps its edges."""
+    section = np.abs(local[:, 1:])
+    for k in range(ROUNDING_STEPS, 0, -1):
+        r = float(half[1:].min()) * k / ROUNDING_STEPS
+        outside = np.linalg.norm(np.maximum(section - (half[1:] - r), 0.0), axis=1) - r
+        if outside.max() <= tolerance:
+            return r
+    return 0.0
 
 
 def rigid_from_mesh(
@@ -402,8 +432,9 @@ def rigid_from_mesh(
 ) -> RigidSpec:
     """A kinematic rigid body from a mesh.
 
-    Collision: at most ``num_boxes`` oriented boxes fitted to clusters of the mesh's solid
-    (:func:`collision_boxes`); surface points are area-sampled.
+    Collision: at most ``num_boxes`` oriented boxes fitted to clusters of the mesh's solid, each
+    rounded as far as its part of the solid allows (:func:`collision_boxes`): a round handle or frame
+    tube collides as the tube, not as the square prism around it; surface points are area-sampled.
 
     Args:
       mesh: a validated mesh [m].
@@ -420,12 +451,14 @@ def rigid_from_mesh(
     centre, _ = principal_frame(mesh.vertices, mesh.faces)
     offset = centre if recenter else np.zeros(3)
     body = TriangleMesh(mesh.vertices - offset, mesh.faces, mesh.source)
+    rows = collision_boxes(body, num_boxes, seed + 1, rounded=True)
     return RigidSpec(
         capsules=np.zeros((0, 7)),
-        boxes=collision_boxes(body, num_boxes, seed + 1),
+        boxes=rows[:, :10],
         surface_points=sample_surface(body, num_surface_points, seed),
         mesh_vertices=body.vertices,
         mesh_faces=mesh.faces.astype(np.int32),
+        box_radii=rows[:, 10],
     )
 
 

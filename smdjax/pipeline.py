@@ -67,6 +67,7 @@ class EpisodeConfig:
     dense_checkpoint: str | None = None
     sparse_selection: str = "c_sparse"  # "c_sparse" | "generic" | "dense_all" (see smdjax.agent.AgentConfig)
     directional_target: str = "parallel"  # "parallel" | "demonstration" (see smdjax.agent.AgentConfig)
+    positional_target: str = "zero"  # "zero" | "demonstration" (see smdjax.agent.AgentConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
 
 
@@ -271,6 +272,7 @@ def score(ep: Episode, wall_start: float) -> EpisodeRecord:
         "optim.method": ep.config.optim.method,
         "sparse.selection": ep.config.sparse_selection,
         "sparse.directional_target": ep.config.directional_target,
+        "sparse.positional_target": ep.config.positional_target,
         "observation.tracker.keypoints": ep.config.tracker.keypoints,
     }
     s["observer_time_s"] = report["observer_time_s"]
@@ -315,10 +317,10 @@ def _final_costs(ep: Episode) -> tuple[float, float]:
 
     rk = geometry.transform_points(jnp.asarray(last["tool_pose"], jnp.float32), jnp.asarray(last["rigid_body"]))
     dk = jnp.asarray(last["deformable"], jnp.float32)
-    c_pos = float(costs.position_cost(rk, dk))
-    target = agent.sparse_plane_target()
-    target = None if target is None else jnp.asarray(target)
-    c_ori = float(costs.orientation_angle(rk[corr.plane_order], dk[corr.plane_order], target))
+    target, offsets = (None if x is None else jnp.asarray(x) for x in agent.sparse_targets())
+    order = jnp.asarray(corr.plane_order)
+    _, terms = costs.keypoint_cost(rk, dk, order, plane_target=target, pair_offsets=offsets)
+    c_pos, c_ori = float(terms["c_pos"]), float(costs.orientation_angle(rk[order], dk[order], target))
     return c_pos, float(np.degrees(c_ori))
 
 

@@ -79,6 +79,7 @@ def episode_config(cfg) -> EpisodeConfig:
         num_pairs=sparse.get("num_pairs", 4),
         sparse_selection=sparse.get("selection", "c_sparse"),
         directional_target=sparse.get("directional_target", "parallel"),
+        positional_target=sparse.get("positional_target", "zero"),
         horizon_frames=loop.get("horizon_frames", 30),
         chunk_frames=loop.get("chunk_frames", 15),
         lift_frames=loop.get("lift_frames", 10),

@@ -153,7 +153,7 @@ def _sparse_ranges():
 
 
 def _episode_rules() -> tuple[Rule, ...]:
-    from .agent import DIRECTIONAL_TARGETS
+    from .agent import DIRECTIONAL_TARGETS, POSITIONAL_TARGETS
     from .planning import PLANNER_CHOICES
     from .sim import available_backends
     from .tasks import registered_tasks
@@ -172,6 +172,7 @@ def _episode_rules() -> tuple[Rule, ...]:
         Rule("sparse.num_pairs", "num_pairs", integer(s_lo, s_hi)),
         Rule("sparse.selection", "sparse_selection", choice("c_sparse", "generic", "dense_all")),
         Rule("sparse.directional_target", "directional_target", choice(*DIRECTIONAL_TARGETS)),
+        Rule("sparse.positional_target", "positional_target", choice(*POSITIONAL_TARGETS)),
         Rule("closed_loop.horizon_frames", "horizon_frames", integer(1)),
         Rule("closed_loop.chunk_frames", "chunk_frames", integer(1)),
         Rule("closed_loop.lift_frames", "lift_frames", integer(1)),

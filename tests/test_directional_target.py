@@ -115,3 +115,33 @@ def test_a_collinear_demonstration_has_no_target():
     line = np.stack([OFFSET, OFFSET + [0.1, 0, 0], OFFSET + [0.2, 0, 0]])
     with pytest.raises(ValueError, match="non-collinear"):
         costs.demonstration_plane_target(line, line + 0.01)
+
+
+def test_pair_offsets_keep_the_demonstrated_relative_position_under_rigid_motion():
+    """c_pos with the demonstration's offsets: zero for the demonstrated pairs moved rigidly together,
+    the paper's mean distance without them, and the displacement of the tool when it moves alone."""
+    rng = np.random.default_rng(11)
+    deform_demo = triangle(rng, 0.1)
+    deform_demo = np.concatenate([deform_demo, deform_demo[:1] + [0.05, 0.02, 0.0]])
+    rigid_demo = deform_demo + rng.normal(scale=0.02, size=deform_demo.shape)
+    order = np.array([0, 1, 2])
+    offsets = costs.demonstration_pair_offsets(rigid_demo, deform_demo, order)
+    np.testing.assert_allclose(offsets @ reference_frame(*deform_demo[order]).T, rigid_demo - deform_demo, atol=1e-6)
+    paper = costs.keypoint_cost(jnp.asarray(rigid_demo), jnp.asarray(deform_demo), jnp.asarray(order))[1]["c_pos"]
+    want = np.mean(np.linalg.norm(rigid_demo - deform_demo, axis=1))
+    assert float(paper) == pytest.approx(want, rel=1e-5)
+    for _ in range(3):
+        rot, shift = random_rotation(rng), rng.normal(size=3)
+        moved_r, moved_d = rigid_demo @ rot.T + shift, deform_demo @ rot.T + shift
+        terms = costs.keypoint_cost(
+            jnp.asarray(moved_r), jnp.asarray(moved_d), jnp.asarray(order), pair_offsets=jnp.asarray(offsets)
+        )[1]
+        assert float(terms["c_pos"]) < 1e-5
+        step = np.array([0.0, 0.0, 0.013])
+        terms = costs.keypoint_cost(
+            jnp.asarray(moved_r + step), jnp.asarray(moved_d), jnp.asarray(order), pair_offsets=jnp.asarray(offsets)
+        )[1]
+        assert float(terms["c_pos"]) == pytest.approx(0.013, abs=1e-5)
+    line = np.stack([OFFSET, OFFSET + [0.1, 0, 0], OFFSET + [0.2, 0, 0]])
+    with pytest.raises(ValueError, match="non-collinear"):
+        costs.demonstration_pair_offsets(line + 0.01, line, order)

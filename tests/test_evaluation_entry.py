@@ -18,7 +18,18 @@ ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "experiments" / "conf"
 #: Methods whose switches the pipeline runs today (the others are refused before any simulation
 #: until their switches are wired; see smdjax.evaluation.methods.SWITCHES).
-WIRED = ["ours", "rekep", "unigarment", "sampling", "no_sparse", "no_dense", "no_pos", "no_ori", "no_sim_grad"]
+WIRED = [
+    "ours",
+    "rekep",
+    "unigarment",
+    "sampling",
+    "no_sparse",
+    "no_dense",
+    "no_pos",
+    "no_ori",
+    "no_sim_grad",
+    "demo_targets",
+]
 
 
 def _evaluate(out: Path, *overrides: str, timeout: int = 900) -> dict:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from smdjax.meshes import MeshError, cloth_from_mesh, load_mesh, rigid_from_mesh, validate_mesh
+from smdjax.meshes import MeshError, cloth_from_mesh, collision_boxes, load_mesh, rigid_from_mesh, validate_mesh
 from smdjax.sim.base import RigidSpec
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -100,7 +100,8 @@ def test_rigid_from_mesh_gives_a_rigid_spec():
 
 
 def _occupied(points, capsules, boxes):
-    """Which ``points (N, 3)`` lie inside any capsule ``(C, 7)`` or oriented box ``(K, 10)``."""
+    """Which ``points (N, 3)`` lie inside any capsule ``(C, 7)`` or oriented box ``(K, 10)`` (sharp) or
+    ``(K, 11)`` (the last column its rounding radius: the box shrunk by r, swept by a sphere of radius r)."""
     from smdjax.geometry_np import quat_to_matrix
 
     inside = np.zeros(len(points), bool)
@@ -109,7 +110,9 @@ def _occupied(points, capsules, boxes):
         t = np.clip((points - a) @ ab / (ab @ ab), 0.0, 1.0)
         inside |= np.linalg.norm(points - a - t[:, None] * ab, axis=1) <= c[6]
     for b in boxes:
-        inside |= np.all(np.abs((points - b[:3]) @ np.asarray(quat_to_matrix(b[3:7]))) <= b[7:10], axis=1)
+        r = b[10] if len(b) > 10 else 0.0
+        local = np.abs((points - b[:3]) @ np.asarray(quat_to_matrix(b[3:7])))
+        inside |= np.linalg.norm(np.maximum(local - (b[7:10] - r), 0.0), axis=1) <= r
     return inside
 
 
@@ -127,7 +130,7 @@ def test_collision_boxes_follow_a_racket_frame_and_its_string_bed():
     assert 1 <= len(spec.boxes) <= 32
     lo, hi = racket.mesh_vertices.min(0) - 0.02, racket.mesh_vertices.max(0) + 0.02
     points = lo + np.random.default_rng(0).random((200_000, 3)) * (hi - lo)
-    ours = _occupied(points, spec.capsules, spec.boxes)
+    ours = _occupied(points, spec.capsules, spec.box_rows())
     truth = _occupied(points, racket.capsules, racket.boxes)
     assert np.sum(ours & truth) / np.sum(ours | truth) > RACKET_COLLISION_IOU
     assert np.sum(truth & ~ours) < 0.05 * np.sum(truth)  # it covers the racket
@@ -135,7 +138,7 @@ def test_collision_boxes_follow_a_racket_frame_and_its_string_bed():
     z = np.linspace(-0.05, 0.05, 2001)
     for x, want in ((racket.boxes[0, 0], 0.004), (racket.capsules[3, 0], 2 * 0.011)):
         line = np.column_stack([np.full_like(z, x), np.zeros_like(z), z])
-        thickness = _occupied(line, spec.capsules, spec.boxes).sum() * (z[1] - z[0])
+        thickness = _occupied(line, spec.capsules, spec.box_rows()).sum() * (z[1] - z[0])
         assert thickness == pytest.approx(want, abs=0.002)
 
 
@@ -311,3 +314,22 @@ def test_a_user_bag_without_regions_runs_the_racket_task_to_a_summary(tmp_path):
     assert stored["success"] == summary["success"] and stored["iterations"] == 3
     assert np.isfinite(stored["final_c_pos_m"]) and stored["success_metrics"]["inside_fraction"] >= 0.0
     assert stored["success"] or stored["failure_module"] == "optimization"
+
+
+def test_collision_boxes_round_a_tube_and_keep_a_blocks_corners():
+    """A cylinder's box is rounded to its radius across the axis (so it collides as the tube, not the
+    square prism around it); a block's box stays sharp."""
+    import trimesh
+
+    tube = trimesh.creation.cylinder(radius=0.015, height=0.3, sections=48)
+    tube.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    rows = collision_boxes(validate_mesh(tube.vertices, tube.faces), max_boxes=1, rounded=True)
+    assert rows.shape == (1, 11)
+    assert np.sort(rows[0, 7:10])[:2] == pytest.approx([0.015, 0.015], abs=1e-3)
+    assert rows[0, 10] == pytest.approx(0.015, abs=0.015 / 8 + 1e-3)
+    block = trimesh.creation.box(extents=[0.05, 0.2, 0.3])
+    rows = collision_boxes(validate_mesh(block.vertices, block.faces), max_boxes=1, rounded=True)
+    assert rows[0, 10] == 0.0
+    np.testing.assert_array_equal(
+        collision_boxes(validate_mesh(block.vertices, block.faces), max_boxes=1), rows[:, :10]
+    )

@@ -136,3 +136,100 @@ def test_shape_errors_are_clear(setup):
     rollout, poses, targets, _ = setup
     with pytest.raises(ValueError, match="rigid_poses has shape"):
         rollout(rollout.initial_state(), poses[:, :3], targets)
+
+
+def _kernel_distances(points: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``rounded_box_distance`` of the contact kernels at ``points (N, 3)`` for one box row ``(11,)``."""
+    import warp as wp
+    from smdjax.kernels import contacts
+
+    @wp.kernel
+    def distances(x: wp.array[wp.vec3], r: wp.array[float], out_d: wp.array[float], out_n: wp.array[wp.vec3]):
+        i = wp.tid()
+        d, n = contacts.rounded_box_distance(
+            x[i], wp.vec3(r[0], r[1], r[2]), wp.quat(r[3], r[4], r[5], r[6]), wp.vec3(r[7], r[8], r[9]), r[10]
+        )
+        out_d[i] = d
+        out_n[i] = n
+
+    x = wp.array(points.astype(np.float32), dtype=wp.vec3, device="cpu")
+    out_d = wp.zeros(len(points), dtype=float, device="cpu")
+    out_n = wp.zeros(len(points), dtype=wp.vec3, device="cpu")
+    wp.launch(distances, dim=len(points), inputs=[x, wp.array(row.astype(np.float32), device="cpu"), out_d, out_n])
+    return out_d.numpy().astype(np.float64), out_n.numpy().astype(np.float64)
+
+
+def _box_row(rng, half, rounding):
+    q = rng.normal(size=4)
+    return np.concatenate([rng.normal(scale=0.1, size=3), q / np.linalg.norm(q), half, [rounding]])
+
+
+def test_a_box_rounded_to_its_cross_section_is_a_cylinder():
+    """A box of half extents (L, r, r) rounded by r against the signed distance of the cylinder of
+    radius r and length 2 L, written independently (radial and axial distances)."""
+    from smdjax.geometry_np import quat_to_matrix
+
+    rng = np.random.default_rng(1)
+    length, radius = 0.12, 0.015
+    row = _box_row(rng, [length, radius, radius], radius)
+    local = rng.uniform(-1.5, 1.5, size=(4000, 3)) * [length, 3 * radius, 3 * radius]
+    points = local @ quat_to_matrix(row[3:7]).T + row[:3]
+    radial, axial = np.linalg.norm(local[:, 1:], axis=1) - radius, np.abs(local[:, 0]) - length
+    want = np.where(
+        (radial > 0) & (axial > 0), np.hypot(np.maximum(radial, 0), np.maximum(axial, 0)), np.maximum(radial, axial)
+    )
+    got, normals = _kernel_distances(points, row)
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+
+
+def test_rounded_box_normals_are_the_distance_gradient_and_zero_rounding_is_the_sharp_box():
+    import warp as wp
+    from smdjax.kernels import contacts
+
+    rng = np.random.default_rng(2)
+    row = _box_row(rng, [0.1, 0.03, 0.012], 0.009)
+    points = row[:3] + rng.normal(scale=0.06, size=(500, 3))
+    d, n = _kernel_distances(points, row)
+    step = 1e-4
+    grad = np.stack(
+        [(_kernel_distances(points + step * e, row)[0] - _kernel_distances(points - step * e, row)[0]) / (2 * step)
+         for e in np.eye(3)], axis=1,
+    )  # fmt: skip
+    smooth = np.linalg.norm(grad, axis=1) > 0.99  # away from the medial planes, where the gradient jumps
+    assert smooth.mean() > 0.9
+    np.testing.assert_allclose(n[smooth], grad[smooth], atol=2e-2)
+    sharp = row.copy()
+    sharp[10] = 0.0
+    d0, n0 = _kernel_distances(points, sharp)
+
+    @wp.kernel
+    def box_only(x: wp.array[wp.vec3], r: wp.array[float], out_d: wp.array[float], out_n: wp.array[wp.vec3]):
+        i = wp.tid()
+        dd, nn = contacts.box_distance(
+            x[i], wp.vec3(r[0], r[1], r[2]), wp.quat(r[3], r[4], r[5], r[6]), wp.vec3(r[7], r[8], r[9])
+        )
+        out_d[i] = dd
+        out_n[i] = nn
+
+    x = wp.array(points.astype(np.float32), dtype=wp.vec3, device="cpu")
+    out_d, out_n = wp.zeros(len(points), dtype=float, device="cpu"), wp.zeros(len(points), dtype=wp.vec3, device="cpu")
+    wp.launch(box_only, dim=len(points), inputs=[x, wp.array(sharp.astype(np.float32), device="cpu"), out_d, out_n])
+    np.testing.assert_array_equal(d0, out_d.numpy())
+    np.testing.assert_array_equal(n0, out_n.numpy())
+
+
+def test_box_radii_are_checked():
+    from smdjax.sim.base import RigidSpec
+
+    rigid = RigidSpec(
+        capsules=np.zeros((0, 7)),
+        boxes=np.array([[0.0, 0.0, 0.0, 0, 0, 0, 1, 0.02, 0.01, 0.005]]),
+        surface_points=np.zeros((1, 3)),
+        mesh_vertices=np.zeros((0, 3)),
+        mesh_faces=np.zeros((0, 3), np.int32),
+        box_radii=np.array([0.006]),
+    )
+    with pytest.raises(ValueError, match="box_radii must be 1 radii in \\[0, each box's smaller y / z half extent\\]"):
+        rigid.box_rows()
+    assert dataclasses.replace(rigid, box_radii=None).box_rows()[0, 10] == 0.0

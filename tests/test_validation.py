@@ -46,6 +46,7 @@ BAD_OPTIONS = [
     ("sim.backend=bullet", "sim.backend", "'bullet'", "'mjx', 'newton'"),
     ("demo.transfer=magic", "demo.transfer", "'magic'", "'template', 'dense'"),
     ("+sparse.directional_target=normal", "sparse.directional_target", "'normal'", "'parallel', 'demonstration'"),
+    ("+sparse.positional_target=offset", "sparse.positional_target", "'offset'", "'zero', 'demonstration'"),
     ("+observation.mode=privileged", "observation.mode", "'privileged'", "a known option of observation"),
     ("+observation.tracker.dense=on", "observation.tracker.dense", "'on'", "'off', 'report', 'anchor'"),
     ("+optim.stepz=3", "optim.stepz", "3", "a known option of optim"),

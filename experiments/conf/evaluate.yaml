@@ -15,6 +15,7 @@ defaults:
   - method@methods.no_pos: no_pos
   - method@methods.no_ori: no_ori
   - method@methods.no_sim_grad: no_sim_grad
+  - method@methods.demo_targets: demo_targets
   - _self_
 
 suite: single        # single: eval.methods on eval.tasks (default: [task]) | paper: the grid under `paper`
@@ -38,7 +39,7 @@ paper:
     methods: [ours, rekep, unigarment, sampling]
     tasks: [racket, hanger, book, peanuts]
   ablation:
-    methods: [ours, no_sparse, no_dense, no_pos, no_ori, no_sim_grad]
+    methods: [ours, no_sparse, no_dense, no_pos, no_ori, no_sim_grad, demo_targets]
     tasks: [racket, hanger]
 quick_overrides:
   optim:

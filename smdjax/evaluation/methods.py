@@ -12,6 +12,8 @@ once, in :data:`SWITCHES`:
   (:mod:`smdjax.evaluation.baselines`);
 * ``observation.tracker.keypoints``: dense | generic, which keypoint tracker anchors the belief
   (C_dense's, or :class:`smdjax.features.GenericKeypointTracker`);
+* ``sparse.directional_target``, ``sparse.positional_target``: parallel | demonstration and
+  zero | demonstration, the targets of c_ori and c_pos (:mod:`smdjax.costs`);
 * ``optim.w_pos``, ``optim.w_ori``: cost weights (0 removes a term);
 * ``optim.through_simulation``: true | false, the gradient through the simulated keypoints.
 
@@ -76,6 +78,20 @@ SWITCHES: dict[str, Switch] = {
             "dense",
             True,
             "keypoint tracker anchoring the belief: C_dense or FPFH frame-to-frame (smdjax.features)",
+        ),
+        Switch(
+            "sparse.directional_target",
+            ("parallel", "demonstration"),
+            "parallel",
+            True,
+            "target of c_ori: parallel keypoint planes (paper) or their demonstrated relative orientation",
+        ),
+        Switch(
+            "sparse.positional_target",
+            ("zero", "demonstration"),
+            "zero",
+            True,
+            "target of c_pos: coinciding keypoints (paper) or each pair's demonstrated offset",
         ),
         Switch("optim.w_pos", None, 1.0, False, "weight of the positional cost c_pos"),
         Switch("optim.w_ori", None, 0.1, False, "weight of the directional cost c_ori"),

@@ -127,7 +127,8 @@ class KeypointProblem:
       plane_order: ``(3,)`` int32 triple spanning the directional planes.
       table_points: ``(M, 3)`` [m] rigid body-frame points kept above the table.
       plane_target: ``(3,)`` the directional target of :func:`smdjax.costs.keypoint_cost`, or None (the
-        paper's parallel planes).
+        paper's parallel planes); pair_offsets: ``(N_s, 3)`` [m] its positional target, or None (the
+        paper's coinciding keypoints).
     """
 
     rigid_body_points: np.ndarray
@@ -136,6 +137,7 @@ class KeypointProblem:
     plane_order: np.ndarray
     table_points: np.ndarray
     plane_target: np.ndarray | None = None
+    pair_offsets: np.ndarray | None = None
 
 
 def waypoint_frames(num_frames: int, num_waypoints: int) -> np.ndarray:
@@ -200,7 +202,9 @@ def trajectory_loss(
 
     def per_world(rk, dk):
         order = jnp.asarray(problem.plane_order)
-        return costs.keypoint_cost(rk, dk, order, config.w_pos, config.w_ori, problem.plane_target)
+        return costs.keypoint_cost(
+            rk, dk, order, config.w_pos, config.w_ori, problem.plane_target, problem.pair_offsets
+        )
 
     cost, terms = jax.vmap(per_world)(rigid_kp, deform_kp)
     steps = jnp.diff(jnp.concatenate([jnp.zeros_like(deltas[:, :1]), deltas], axis=1), axis=1)

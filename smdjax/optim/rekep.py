@@ -54,7 +54,13 @@ def subgoal_objective(
     pose = geometry.pose_retract(start_pose, x)
     rigid = geometry.transform_points(pose, jnp.asarray(problem.rigid_body_points))
     cost, terms = costs.keypoint_cost(
-        rigid, deformable_keypoints, jnp.asarray(problem.plane_order), config.w_pos, config.w_ori, problem.plane_target
+        rigid,
+        deformable_keypoints,
+        jnp.asarray(problem.plane_order),
+        config.w_pos,
+        config.w_ori,
+        problem.plane_target,
+        problem.pair_offsets,
     )
     low = geometry.transform_points(pose, jnp.asarray(problem.table_points))[:, 2]
     table = jnp.sum(jax.nn.relu(config.table_clearance - low) ** 2)

@@ -101,6 +101,9 @@ class RigidSpec:
         orientation (xyzw) and half extents [m], body frame.
       surface_points: ``(N, 3)`` [m] samples of the surface (keypoints, observation, success).
       mesh_vertices, mesh_faces: a triangle mesh of the body for rendering and depth cameras.
+      box_radii: ``(K,)`` [m] rounding radius of each box's four edges along its own x axis (its
+        cross-section a rounded rectangle, its ends flat), at most its smaller y / z half extent;
+        None for sharp boxes.
     """
 
     capsules: np.ndarray
@@ -108,6 +111,22 @@ class RigidSpec:
     surface_points: np.ndarray
     mesh_vertices: np.ndarray
     mesh_faces: np.ndarray
+    box_radii: np.ndarray | None = None
+
+    def box_rows(self) -> np.ndarray:
+        """``(K, 11)`` rows ``[box (10), rounding radius]`` of :attr:`boxes` and :attr:`box_radii`."""
+        boxes = np.asarray(self.boxes, np.float64).reshape(-1, 10)
+        radii = np.zeros(len(boxes)) if self.box_radii is None else np.asarray(self.box_radii, np.float64)
+        if (
+            radii.shape != (len(boxes),)
+            or np.any(radii < 0)
+            or np.any(radii > boxes[:, 8:10].min(axis=1, initial=np.inf))
+        ):
+            raise ValueError(
+                f"RigidSpec.box_radii must be {len(boxes)} radii in [0, each box's smaller y / z half extent] [m], "
+                f"got {radii}"
+            )
+        return np.concatenate([boxes, radii[:, None]], axis=1)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

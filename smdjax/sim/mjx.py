@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -282,7 +283,14 @@ def build_mjcf(scene: SceneSpec, options: MjxOptions = MjxOptions()) -> str:
             f'contype="{_WORLD_CONTYPE}" conaffinity="{_WORLD_CONAFF}" friction="{friction}" '
             f'solref="{_fmt(solref)}" solimp="{solimp}"/>'
         )
-    for i, b in enumerate(np.asarray(scene.rigid.boxes, np.float64).reshape(-1, 10)):
+    rows = scene.rigid.box_rows()
+    if np.any(rows[:, 10] > 0):
+        warnings.warn(
+            "the MJX backend collides rounded boxes (RigidSpec.box_radii, a user mesh's collision model) as their "
+            "sharp outer boxes: MuJoCo has no rounded box; the Newton backend rounds them",
+            stacklevel=2,
+        )
+    for i, b in enumerate(rows[:, :10]):
         quat_wxyz = np.array([b[6], b[3], b[4], b[5]])
         lines.append(
             f'      <geom name="tool_box{i}" type="box" pos="{_fmt(b[:3])}" quat="{_fmt(quat_wxyz)}" '

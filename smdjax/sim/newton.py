@@ -173,7 +173,7 @@ class _WorldTables:
             if s.loose_particles.shape[0]:
                 pair_contact[b, : s.num_particles] = 1
         capsules, capsule_count = _stack_primitives([s.rigid.capsules for s in scenes], contact_kernels.CAPSULE_ROW)
-        boxes, box_count = _stack_primitives([s.rigid.boxes for s in scenes], contact_kernels.BOX_ROW)
+        boxes, box_count = _stack_primitives([s.rigid.box_rows() for s in scenes], contact_kernels.BOX_ROW)
         return _WorldTables(
             contact=contact,
             ground_height=np.array([s.ground_height for s in scenes], np.float32),
