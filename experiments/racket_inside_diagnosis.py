@@ -48,6 +48,7 @@ def _report(task, instance, q, pose, body_points) -> dict:
 def _inside_collision_solids(rigid, pose, points) -> np.ndarray:
     """``(N,)`` bool: world ``points (N, 3)`` [m] inside one of ``rigid``'s capsules or boxes at ``pose``."""
     from smdjax.geometry_np import pose_inverse, quat_to_matrix, transform_points
+    from smdjax.meshes import rounded_box_distance
 
     local = transform_points(pose_inverse(np.asarray(pose, np.float64)), np.asarray(points, np.float64))
     inside = np.zeros(len(local), bool)
@@ -55,10 +56,8 @@ def _inside_collision_solids(rigid, pose, points) -> np.ndarray:
         a, b = np.array([a_x, a_y, a_z]), np.array([b_x, b_y, b_z])
         t = np.clip((local - a) @ (b - a) / max((b - a) @ (b - a), 1e-12), 0.0, 1.0)
         inside |= np.linalg.norm(local - (a + t[:, None] * (b - a)), axis=1) < radius
-    for row in rigid.box_rows():  # rounded boxes: the box shrunk by r, swept by a sphere of radius r
-        box_local = (local - row[:3]) @ quat_to_matrix(row[3:7])
-        inside |= np.linalg.norm(np.maximum(np.abs(box_local) - (row[7:10] - row[10]), 0.0), axis=1) < row[10]
-        inside |= np.all(np.abs(box_local) < row[7:10] - row[10], axis=1)
+    for row in rigid.box_rows():
+        inside |= rounded_box_distance((local - row[:3]) @ quat_to_matrix(row[3:7]), row[7:10], row[10]) < 0.0
     return inside
 
 

@@ -611,8 +611,7 @@ class Agent:
         rigid_rows = np.array([r for r, _ in stage.pairs], np.int32)
         deform_rows = np.array([d - num_rigid for _, d in stage.pairs], np.int32)
         same = np.array_equal(rigid_rows, corr.rigid_indices) and np.array_equal(deform_rows, corr.deformable_indices)
-        kr = geometry_np.transform_points(self.lesson.final_tool_pose, self.lesson.rigid_keypoints)[rigid_rows]
-        kd = self.lesson.skeleton_final[deform_rows]
+        kr, kd = self._demonstrated_pairs(rigid_rows, deform_rows)
         # another set of pairs than C_sparse: its own best plane triple in the demonstration
         plane_order = corr.plane_order if same else sparse.best_plane_triple(kr, kd)
         rigid_pairs = self.rigid_keypoints[rigid_rows]
@@ -633,12 +632,17 @@ class Agent:
             return None
         return costs.demonstration_pair_offsets(rigid, deformable, plane_order)
 
+    def _demonstrated_pairs(self, rigid_rows: np.ndarray, deform_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rigid and deformable keypoints ``(N_s, 3)`` [m] of these rows at the demonstration's end."""
+        lesson = self.lesson
+        kr = geometry_np.transform_points(lesson.final_tool_pose, lesson.rigid_keypoints)[rigid_rows]
+        return kr, lesson.skeleton_final[deform_rows]
+
     def sparse_targets(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """:meth:`plane_target` and :meth:`pair_offsets` of C_sparse."""
-        lesson = self.lesson
-        corr, order = lesson.correspondences, lesson.correspondences.plane_order
-        kr = geometry_np.transform_points(lesson.final_tool_pose, lesson.rigid_keypoints)[corr.rigid_indices]
-        kd = lesson.skeleton_final[corr.deformable_indices]
+        corr = self.lesson.correspondences
+        kr, kd = self._demonstrated_pairs(corr.rigid_indices, corr.deformable_indices)
+        order = corr.plane_order
         return self.plane_target(kr[order], kd[order]), self.pair_offsets(kr, kd, order)
 
     def plane_target(self, rigid_plane: np.ndarray, deformable_plane: np.ndarray) -> np.ndarray | None:

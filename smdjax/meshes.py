@@ -409,16 +409,25 @@ ROUNDING_STEPS = 8
 ROUNDING_TOLERANCE_VOXELS = 0.25
 
 
+def rounded_box_distance(local: np.ndarray, half: np.ndarray, rounding: float) -> np.ndarray:
+    """Signed distance ``(N,)`` [m] of box-frame points ``local (N, 3)`` [m] to a box of half extents
+    ``half (3,)`` whose four edges along its x axis are rounded by ``rounding`` [m] (the numpy twin of
+    the contact kernel's ``rounded_box_distance``; ``rounding = 0``: the sharp box)."""
+    q = np.abs(local[:, 1:]) - (half[1:] - rounding)
+    section = np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0) - rounding
+    ends = np.abs(local[:, 0]) - half[0]
+    both = np.stack([section, ends], axis=1)
+    return np.linalg.norm(np.maximum(both, 0.0), axis=1) + np.minimum(both.max(axis=1), 0.0)
+
+
 def _largest_rounding(local: np.ndarray, half: np.ndarray, tolerance: float) -> float:
     """The largest rounding radius [m] of the box's edges along its x axis (a multiple of
     ``min(half[1:]) / ROUNDING_STEPS``) at which every point of ``local (N, 3)`` [m] (box frame,
     centred) stays within ``tolerance`` [m] of the rounded box: a tube's box becomes the tube, a
     block keeps its edges."""
-    section = np.abs(local[:, 1:])
     for k in range(ROUNDING_STEPS, 0, -1):
         r = float(half[1:].min()) * k / ROUNDING_STEPS
-        outside = np.linalg.norm(np.maximum(section - (half[1:] - r), 0.0), axis=1) - r
-        if outside.max() <= tolerance:
+        if rounded_box_distance(local, half, r).max() <= tolerance:
             return r
     return 0.0
 

@@ -101,7 +101,7 @@ def test_rigid_from_mesh_gives_a_rigid_spec():
 
 def _occupied(points, capsules, boxes):
     """Which ``points (N, 3)`` lie inside any capsule ``(C, 7)`` or oriented box ``(K, 10)`` (sharp) or
-    ``(K, 11)`` (the last column its rounding radius: the box shrunk by r, swept by a sphere of radius r)."""
+    ``(K, 11)`` (the last column the rounding radius of its edges along its x axis)."""
     from smdjax.geometry_np import quat_to_matrix
 
     inside = np.zeros(len(points), bool)
@@ -110,9 +110,8 @@ def _occupied(points, capsules, boxes):
         t = np.clip((points - a) @ ab / (ab @ ab), 0.0, 1.0)
         inside |= np.linalg.norm(points - a - t[:, None] * ab, axis=1) <= c[6]
     for b in boxes:
-        r = b[10] if len(b) > 10 else 0.0
-        local = np.abs((points - b[:3]) @ np.asarray(quat_to_matrix(b[3:7])))
-        inside |= np.linalg.norm(np.maximum(local - (b[7:10] - r), 0.0), axis=1) <= r
+        local = (points - b[:3]) @ np.asarray(quat_to_matrix(b[3:7]))
+        inside |= meshes.rounded_box_distance(local, b[7:10], b[10] if len(b) > 10 else 0.0) <= 0.0
     return inside
 
 

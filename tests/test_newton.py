@@ -196,6 +196,11 @@ def test_rounded_box_normals_are_the_distance_gradient_and_zero_rounding_is_the_
         [(_kernel_distances(points + step * e, row)[0] - _kernel_distances(points - step * e, row)[0]) / (2 * step)
          for e in np.eye(3)], axis=1,
     )  # fmt: skip
+    from smdjax.geometry_np import quat_to_matrix
+    from smdjax.meshes import rounded_box_distance
+
+    local = (points - row[:3]) @ quat_to_matrix(row[3:7])
+    np.testing.assert_allclose(rounded_box_distance(local, row[7:10], row[10]), d, atol=2e-6)  # the numpy twin
     smooth = np.linalg.norm(grad, axis=1) > 0.99  # away from the medial planes, where the gradient jumps
     assert smooth.mean() > 0.9
     np.testing.assert_allclose(n[smooth], grad[smooth], atol=2e-2)
