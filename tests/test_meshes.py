@@ -332,3 +332,66 @@ def test_collision_boxes_round_a_tube_and_keep_a_blocks_corners():
     np.testing.assert_array_equal(
         collision_boxes(validate_mesh(block.vertices, block.faces), max_boxes=1), rows[:, :10]
     )
+
+
+def _winding_number(points, triangles):
+    """Generalised winding number of a closed triangle surface at ``points`` (van Oosterom-Strackee
+    solid angles): 1 inside, 0 outside; independent of the ray casting under test."""
+    a, b, c = (triangles[None, :, i] - points[:, None] for i in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+    det = np.einsum("nfk,nfk->nf", a, np.cross(b, c))
+    dot = lambda u, v: np.einsum("nfk,nfk->nf", u, v)  # noqa: E731
+    den = la * lb * lc + dot(a, b) * lc + dot(b, c) * la + dot(c, a) * lb
+    return np.abs((2 * np.arctan2(det, den)).sum(axis=1) / (4 * np.pi))
+
+
+@pytest.mark.parametrize("shape", ["tube", "plate", "ring"])
+def test_mid_surface_points_lie_on_the_axis_or_mid_plane_inside_the_solid(shape):
+    from smdjax.meshes import mid_surface_points, sample_surface
+
+    solid = {
+        "tube": lambda: trimesh.creation.cylinder(radius=0.01, height=0.3, sections=48),
+        "plate": lambda: trimesh.creation.box(extents=(0.3, 0.2, 0.01)),
+        "ring": lambda: trimesh.creation.annulus(r_min=0.1, r_max=0.12, height=0.02, sections=64),
+    }[shape]()
+    mesh = validate_mesh(solid.vertices, solid.faces)
+    mid = mid_surface_points(mesh, 300, seed=3)
+    surface = sample_surface(mesh, 300, seed=3)
+    assert mid.shape == (300, 3)
+    assert np.all(_winding_number(mid, mesh.vertices[mesh.faces]) > 0.99)  # every sample moved inside
+    assert np.all(np.linalg.norm(mid - surface, axis=1) > 1e-4)
+    # samples of the large faces (tube side, plate faces, ring top / bottom / walls) land on the middle
+    if shape == "tube":
+        side = np.abs(surface[:, 2]) < 0.15 - 1e-6
+        assert np.linalg.norm(mid[side, :2], axis=1).max() < 1e-3
+    elif shape == "plate":
+        faces = np.abs(np.abs(surface[:, 2]) - 0.005) < 1e-9
+        assert faces.mean() > 0.8 and np.abs(mid[faces, 2]).max() < 1e-6
+    else:
+        radius, z = np.linalg.norm(surface[:, :2], axis=1), surface[:, 2]
+        caps = np.abs(np.abs(z) - 0.01) < 1e-9
+        walls = ~caps
+        assert np.abs(mid[caps, 2]).max() < 1e-6
+        mid_radius = np.linalg.norm(mid[walls, :2], axis=1)
+        assert np.abs(mid_radius - 0.11).max() < 2e-3, (radius[walls].min(), mid_radius.min(), mid_radius.max())
+
+
+def test_a_user_racket_is_scored_on_its_mid_surface_like_the_procedural_one(tmp_path):
+    """A racket mesh's check samples lie where the procedural racket's do (frame axes, string
+    mid-plane), inside its solid; the procedural racket's are its own samples."""
+    task = get_task("racket")
+    procedural = task.build(NO_DEFORMATION, 0)
+    assert not procedural.extras["user_mesh_check"]
+    assert procedural.extras["check_points"] is procedural.scene.rigid.surface_points
+    user = task.build(
+        {"rigid_mesh": str(racket_obj(tmp_path / "minus.obj", head_along_minus_x=True)), **NO_DEFORMATION}, 0
+    )
+    rigid = user.scene.rigid
+    check = user.extras["check_points"]
+    assert user.extras["user_mesh_check"] and check.shape == rigid.surface_points.shape
+    assert np.mean(_winding_number(check, rigid.mesh_vertices[rigid.mesh_faces]) > 0.5) > 0.97
+    # the racket lies in its body x-y plane: the procedural samples' median height is 0, the mesh's
+    # surface samples' is half its thickness; its check samples come back to the plane
+    height = lambda points: float(np.median(np.abs(points[:, 2])))  # noqa: E731
+    assert height(procedural.extras["check_points"]) < 1e-4
+    assert height(rigid.surface_points) > 1e-3 and height(check) < 0.1 * height(rigid.surface_points)

@@ -57,7 +57,7 @@ DEFAULT_CONFIG = {
         "friction": 0.05,  # slippery bag lining; higher friction makes the loss landscape rough
     },
     "success": {
-        "inside_fraction": 0.95,  # share of racket surface samples inside the bag
+        "inside_fraction": 0.95,  # share of the racket's solid samples (frame axes, string mid-plane) inside the bag
         "max_axis_angle_deg": 20.0,  # racket long axis vs bag axis
         "max_face_angle_deg": 35.0,  # racket face normal vs bag normal
         "tolerance": 0.02,  # slack for 'inside' tests [m]
@@ -69,6 +69,14 @@ DEFAULT_CONFIG = {
 # instance's draw (shape ranges, placements, user meshes).
 _AGENT_KEYS = ("cell_size", "bag_puff", "insert_height", "lift_height", "grasp_count", "lift_frames", "insert_frames",
                "physics")  # fmt: skip
+
+
+def _mid_surface(rigid, seed: int) -> np.ndarray:
+    """``(N, 3)`` [m] mid-surface samples of a user racket's mesh, as many as its surface samples."""
+    from .. import meshes
+
+    mesh = meshes.TriangleMesh(np.asarray(rigid.mesh_vertices, np.float64), np.asarray(rigid.mesh_faces))
+    return meshes.mid_surface_points(mesh, len(rigid.surface_points), seed)
 
 
 def _racket_extent(rigid, params) -> tuple[float, float, float]:
@@ -120,7 +128,8 @@ class RacketTask(Task):
     def sample(self, cfg: dict, seed: int) -> dict:
         """The instance's random draw: ``racket_params``, ``rigid`` (its RigidSpec, or the user's), ``tip``
         (x of the head tip [m], body frame), ``bag_length``, ``bag_width`` [m], ``bag_pose (7,)``,
-        ``racket_pose (7,)``, ``cloth`` (None or a user ClothMesh)."""
+        ``racket_pose (7,)``, ``cloth`` (None or a user ClothMesh), ``check_points`` (None, or a user
+        racket's ``(N, 3)`` mid-surface samples [m] for the success check)."""
         rng = np.random.default_rng(seed)
         params = sample_racket(cfg["subtype"], rng, tuple(cfg["scale_range"]))
         reference = make_racket(params, seed=seed)
@@ -128,6 +137,8 @@ class RacketTask(Task):
         user_rigid, user_cloth = common.user_meshes(cfg, seed, reference)
         rigid = user_rigid if user_rigid is not None else reference
         length, width, tip = _racket_extent(rigid, None if user_rigid is not None else params)
+        # the check scores a racket's solid, where make_racket samples it (frame axes, string mid-plane)
+        check_points = None if user_rigid is None else _mid_surface(rigid, seed)
         bag_length = length + cfg["bag_margin_length"]
         bag_width = width + cfg["bag_margin_width"]
         if user_cloth is not None:  # laid out with the closed end at x = 0, the opening towards +x
@@ -143,7 +154,7 @@ class RacketTask(Task):
         racket_pose = np.concatenate([start_world, common.yaw_quat(yaw + np.pi + r_yaw)])
         return {
             "racket_params": params, "rigid": rigid, "tip": tip, "bag_length": bag_length, "bag_width": bag_width,
-            "bag_pose": bag_pose, "racket_pose": racket_pose, "cloth": user_cloth,
+            "bag_pose": bag_pose, "racket_pose": racket_pose, "cloth": user_cloth, "check_points": check_points,
         }  # fmt: skip
 
     def assemble(self, cfg: dict, draw: dict, seed: int) -> TaskInstance:
@@ -199,7 +210,14 @@ class RacketTask(Task):
             regions=mesh.regions,
             rigid_initial_pose=np.asarray(draw["racket_pose"], np.float32),
             stages=common.load_stages(self.name),
-            extras={"config": cfg, "racket_params": params, "bag_pose": bag_pose, "tip": tip},
+            extras={
+                "config": cfg,
+                "racket_params": params,
+                "bag_pose": bag_pose,
+                "tip": tip,
+                "user_mesh_check": draw.get("check_points") is not None,
+                "check_points": rigid.surface_points if draw.get("check_points") is None else draw["check_points"],
+            },  # fmt: skip
         )
 
     # ------------------------------------------------------------------ agent
@@ -318,12 +336,14 @@ class RacketTask(Task):
         ``in_outline`` (within the bag's outline in x and y), ``covered`` (the top layer's particle
         nearest in the plane is above it) and ``above_floor`` (the bottom layer's nearest is below it),
         each with the ``success.tolerance`` slack, in the bag frame of ``particle_q (P, 3)`` [m].
-        ``body_points (N, 3)`` [m] in the racket's body frame default to its ``surface_points``.
+        ``body_points (N, 3)`` [m] in the racket's body frame default to the instance's check points:
+        samples of the racket's solid on its mid-surface (a procedural racket's frame axes and string
+        mid-plane, a user mesh's :func:`smdjax.meshes.mid_surface_points`).
         """
         tol = instance.extras["config"]["success"]["tolerance"]
         q = np.asarray(particle_q)
         inv = geometry.pose_inverse(jnp.asarray(self.deformable_frame(q, instance)))
-        body = instance.scene.rigid.surface_points if body_points is None else body_points
+        body = instance.extras["check_points"] if body_points is None else body_points
         pts_world = geometry.transform_points(jnp.asarray(rigid_pose), jnp.asarray(body))
         pts = np.asarray(geometry.transform_points(inv, pts_world))
         local_q = np.asarray(geometry.transform_points(inv, jnp.asarray(q)))
@@ -341,12 +361,16 @@ class RacketTask(Task):
 
     @world_only
     def success(self, instance: TaskInstance, particle_q: np.ndarray, rigid_pose: np.ndarray) -> SuccessReport:
-        """Racket fully inside (surface samples between the layers, within the bag's outline) and aligned."""
+        """Racket fully inside (its solid's samples between the layers, within the bag's outline) and aligned."""
         cfg = instance.extras["config"]["success"]
         q = np.asarray(particle_q)
         frame = jnp.asarray(self.deformable_frame(q, instance))
         tests = self.inside_tests(instance, q, rigid_pose)
         fraction = float(np.logical_and.reduce(list(tests.values())).mean())
+        extra = {}
+        if instance.extras["user_mesh_check"]:
+            on_surface = self.inside_tests(instance, q, rigid_pose, instance.scene.rigid.surface_points)
+            extra["surface_inside_fraction"] = float(np.logical_and.reduce(list(on_surface.values())).mean())
 
         rot = np.asarray(geometry.quat_to_matrix(jnp.asarray(rigid_pose[3:])))
         frame_rot = np.asarray(geometry.quat_to_matrix(frame[3:]))
@@ -371,5 +395,6 @@ class RacketTask(Task):
                 "face_angle_deg": float(face_angle),
                 # which of the inside tests the samples fail (a sample may fail several)
                 **{f"failing_{name}_fraction": float(1.0 - passed.mean()) for name, passed in tests.items()},
+                **extra,  # a user mesh: the share of its surface samples inside, for comparison
             },
         )
