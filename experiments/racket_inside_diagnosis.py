@@ -152,9 +152,9 @@ def main() -> None:
         "rigid": args.rigid_mesh or ("procedural, boxes of its render mesh" if args.mesh_boxes else "procedural"),
         "collision": {"capsules": len(rigid.capsules), "boxes": len(rigid.boxes)},
         "demonstration": {"success": demo.success.success, **demo.success.metrics},
-        "check_samples": _report(task, instance, q, pose, np.asarray(rigid.surface_points)),
+        "check_samples": _report(task, instance, q, pose, np.asarray(instance.extras["check_points"])),
         "render_mesh_area_samples": _report(task, instance, q, pose, sample_surface(render, AREA_SAMPLES, 0)),
-        "cloth": _cloth_report(task, instance, q, pose, np.asarray(rigid.surface_points)),
+        "cloth": _cloth_report(task, instance, q, pose, np.asarray(instance.extras["check_points"])),
     }
     variant = Path(args.rigid_mesh).stem if args.rigid_mesh else ("mesh-boxes" if args.mesh_boxes else "procedural")
     out = Path("outputs") / f"racket_inside_diagnosis-{variant}-{args.seed}.json"
@@ -172,7 +172,7 @@ def _episode(args) -> None:
     summary, instance, q, pose = _episode_final_state(args.seed, args.rigid_mesh, args.override, args.mesh_boxes)
     rigid = instance.scene.rigid
     render = TriangleMesh(np.asarray(rigid.mesh_vertices, np.float64), np.asarray(rigid.mesh_faces), "render mesh")
-    checks = np.asarray(rigid.surface_points)
+    checks = np.asarray(instance.extras["check_points"])
     result = {
         "seed": args.seed,
         "rigid": args.rigid_mesh or ("procedural, boxes of its render mesh" if args.mesh_boxes else "procedural"),
