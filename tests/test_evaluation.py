@@ -282,6 +282,60 @@ def test_evaluation_writes_results_tables_chart_and_gifs(tmp_path, monkeypatch):
     assert not (tmp_path / "results.md").exists()  # suite=single never writes the docs
 
 
+def test_replay_draws_the_gifs_of_cells_run_without_them(tmp_path, monkeypatch):
+    monkeypatch.setattr("smdjax.evaluation.preflight", lambda *a, **k: None)
+    cfg = _cfg(tmp_path)
+    cfg["eval"] = dict(cfg["eval"], gifs=False)
+    evaluate_from_config(cfg, {"racket": cfg}, episode_fn=_no_crash_episode, progress=False)
+    out = Path(cfg["output_dir"])
+    assert not (out / "gifs").exists()
+    calls = []
+
+    def counted(config):
+        calls.append(int(config["seed"]))
+        return _no_crash_episode(config)
+
+    cfg["eval"] = dict(cfg["eval"], run=False, replay_gifs=True)
+    results = evaluate_from_config(cfg, {"racket": cfg}, episode_fn=counted, progress=False)
+    assert sorted(calls) == [10000, 10000, 10001]  # ours: first success and failure; no_pos: first failure
+    assert sorted(p.name for p in (out / "gifs" / "racket" / "ours").iterdir()) == [
+        "failure-seed-10001.gif",
+        "success-seed-10000.gif",
+    ]
+    assert [p.name for p in (out / "gifs" / "racket" / "no_pos").iterdir()] == ["failure-seed-10000.gif"]
+    replays = {r["id"]: r for r in results["gif_replays"]}
+    assert set(replays) == {"racket/ours/seed-10000", "racket/ours/seed-10001", "racket/no_pos/seed-10000"}
+    assert all(r["gif"] and r["replay_success"] == r["stored_success"] for r in replays.values())
+    assert results["methods"]["ours"]["episodes"] == 4  # replays are never counted
+    assert (out / "replays" / "episodes" / "racket" / "ours" / "seed-10000.json").is_file()
+    again = evaluate_from_config(cfg, {"racket": cfg}, episode_fn=counted, progress=False)
+    assert len(calls) == 3 and again["gif_replays"] == []  # every GIF is there: nothing replays
+
+
+def test_replay_that_ends_otherwise_draws_no_gif(tmp_path, monkeypatch):
+    monkeypatch.setattr("smdjax.evaluation.preflight", lambda *a, **k: None)
+    cfg = _cfg(tmp_path)
+    cfg["eval"] = dict(cfg["eval"], methods=["ours"], gifs=False)
+    evaluate_from_config(cfg, {"racket": cfg}, episode_fn=_no_crash_episode, progress=False)
+    cfg["eval"] = dict(cfg["eval"], run=False, replay_gifs=True)
+
+    def flipped(config):  # another machine: seed 10000 no longer succeeds
+        return _no_crash_episode(dict(config, seed=10001) if int(config["seed"]) == 10000 else config)
+
+    results = evaluate_from_config(cfg, {"racket": cfg}, episode_fn=flipped, progress=False)
+    replays = {r["id"]: r for r in results["gif_replays"]}
+    assert replays["racket/ours/seed-10000"] == {
+        "id": "racket/ours/seed-10000",
+        "stored_success": True,
+        "replay_success": False,
+        "stored_final_c_pos_m": 0.0,
+        "replay_final_c_pos_m": 0.01,
+        "gif": False,
+    }
+    folder = Path(cfg["output_dir"]) / "gifs" / "racket" / "ours"
+    assert [p.name for p in folder.iterdir()] == ["failure-seed-10001.gif"]  # the success GIF is not drawn
+
+
 def test_docs_tables_only_from_held_out_seeds(tmp_path, monkeypatch):
     monkeypatch.setattr("smdjax.evaluation.preflight", lambda *a, **k: None)
     docs = tmp_path / "results.md"

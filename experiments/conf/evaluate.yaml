@@ -32,6 +32,7 @@ eval:
   run: true          # false: only aggregate the episodes already stored
   rerun_stale: false # true: re-run stored episodes made with another config (default: refuse)
   gifs: true         # one success and one failure rollout GIF per cell
+  replay_gifs: false # true: cells without their GIFs (run with gifs=false) replay one stored episode of each kind (outputs under replays/; not counted)
   docs: docs/results.md
   write_docs: null   # null: only with suite=paper (refused unless every seed is held out)
 paper:

@@ -11,7 +11,9 @@
    > 1, each cell's episodes run that many at a time as one batched episode, :mod:`smdjax.batched`);
 3. aggregates (:mod:`.report`): ``results.json`` (``methods -> name -> {episodes, successes, ci95,
    ..., tasks -> task -> cell}``), ``tables.md``, ``success_rates.png``, and one success and one
-   failure GIF per cell; with ``suite=paper`` it rewrites the generated section of docs/results.md,
+   failure GIF per cell (``eval.replay_gifs``: drawn for the cells that ran without GIFs by
+   replaying one stored episode of each kind, :func:`.harness.replay_for_gifs`); with
+   ``suite=paper`` it rewrites the generated section of docs/results.md,
    which it refuses unless every episode used a held-out seed.
 
 Seeds: ``first_seed .. first_seed + episodes - 1`` for every cell (the same instances for every
@@ -26,7 +28,7 @@ from pathlib import Path
 
 from ..io import write_json_atomic
 from .baselines import dense_all_correspondences, generic_sparse_correspondences
-from .harness import EpisodeSpec, EpisodeStore, execute, make_specs, run_episodes
+from .harness import EpisodeSpec, EpisodeStore, execute, make_specs, replay_for_gifs, run_episodes
 from .methods import SWITCHES, Method, MethodError, merge, parse_methods, preflight, select
 from .report import (
     HELD_OUT_SEEDS_FROM,
@@ -201,7 +203,14 @@ def evaluate_from_config(
         records = run_episodes(specs, methods, store, workers, address, episode_fn, gifs, progress, **batch)
     else:
         records = [r for r in (store.load(s) for s in specs) if r is not None]
+    replays = None
+    if ev.get("replay_gifs", False):
+        run_options = {"workers": int(ev.get("workers", 0)), "address": ev.get("address"), "progress": progress}
+        gifs = report.GifKeeper(out)
+        replays = replay_for_gifs(specs, records, methods, out, gifs, episode_fn=episode_fn, **run_options)
     results = aggregate(records, {n: m.label for n, m in methods.items()})
+    if replays is not None:
+        results["gif_replays"] = replays
     results["run"] = {
         "suite": cfg.get("suite", "single"),
         "episodes_per_cell": int(cfg["episodes"]),
@@ -242,6 +251,7 @@ __all__ = [
     "make_specs",
     "parse_methods",
     "preflight",
+    "replay_for_gifs",
     "run_episodes",
     "suite_cells",
     "tables_markdown",

@@ -371,6 +371,67 @@ def run_episodes(
     return [records[spec.id] for spec in specs]
 
 
+def replay_for_gifs(
+    specs: list[EpisodeSpec],
+    records: list[dict],
+    methods: dict[str, Method],
+    root: str | Path,
+    gifs,
+    **run_options,
+) -> list[dict]:
+    """Replay stored episodes to draw the GIFs their cells lack (cells run with ``eval.gifs=false``).
+
+    For every cell (task, method) of ``specs`` and each kind (success, failure) that ``gifs``
+    (:class:`smdjax.evaluation.report.GifKeeper`) has no GIF of, the first stored valid episode of
+    that kind runs again with its stored config (episodes are deterministic on one machine and
+    install; another may flip a close one). The replays are stored under ``<root>/replays``
+    (:class:`EpisodeStore`, so a rerun resumes them) and are never counted in any table. A GIF is
+    drawn only when the replay ends as the stored episode did.
+
+    Args:
+      specs: the evaluation's episode specs. records: their stored records (``run_episodes``' output
+        or the store's), matched by ``id``. run_options: ``run_episodes``' workers, address,
+        episode_fn and progress.
+
+    Returns:
+      One entry per replayed episode: ``{"id", "stored_success", "replay_success",
+      "stored_final_c_pos_m", "replay_final_c_pos_m", "gif"}`` (``gif``: drawn or already there).
+    """
+    stored = {r["id"]: r for r in records if r.get("valid", True) and not is_lost(r)}
+    wanted = []
+    for kind in ("success", "failure"):
+        seen: set[tuple[str, str]] = set()
+        for spec in specs:
+            cell = (spec.task, spec.method)
+            record = stored.get(spec.id)
+            if cell in seen or record is None or bool(record["summary"].get("success")) != (kind == "success"):
+                continue
+            seen.add(cell)
+            if not gifs.has(spec.task, spec.method, kind):
+                wanted.append(spec)
+
+    def draw_if_same(replay: dict, rollout: dict | None) -> None:
+        if bool(replay["summary"].get("success")) == bool(stored[replay["id"]]["summary"].get("success")):
+            gifs(replay, rollout)
+
+    replays = run_episodes(wanted, methods, EpisodeStore(Path(root) / "replays"), on_result=draw_if_same, **run_options)
+    report = []
+    for replay in replays:
+        original = stored[replay["id"]]["summary"]
+        kind = "success" if original.get("success") else "failure"
+        report.append(
+            {
+                "id": replay["id"],
+                "stored_success": bool(original.get("success")),
+                "replay_success": bool(replay["summary"].get("success")),
+                "stored_final_c_pos_m": original.get("final_c_pos_m"),
+                "replay_final_c_pos_m": replay["summary"].get("final_c_pos_m"),
+                "gif": gifs.has(replay["task"], replay["method"], kind),
+            }
+        )
+    return report
+
+
 def check_batchable(specs: list[EpisodeSpec]) -> None:
     """Before any simulation: the default batch function needs every episode on ``sim.backend=newton``
     (the backend with batched rollouts)."""

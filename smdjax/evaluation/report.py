@@ -326,14 +326,18 @@ class GifKeeper:
     def __init__(self, root: Path):
         self.root = Path(root) / "gifs"
 
+    def has(self, task: str, method: str, kind: str) -> bool:
+        """Whether the cell's ``kind`` ("success" | "failure") GIF is on disk."""
+        folder = self.root / task / method
+        return folder.is_dir() and any(folder.glob(f"{kind}-*.gif"))
+
     def __call__(self, record: dict, rollout: dict | None) -> None:
         if rollout is None or not record.get("valid", True):
             return
         kind = "success" if record["summary"].get("success") else "failure"
-        folder = self.root / record["task"] / record["method"]
-        if folder.is_dir() and any(folder.glob(f"{kind}-*.gif")):
+        if self.has(record["task"], record["method"], kind):
             return
-        rollout_gif(rollout, folder / f"{kind}-seed-{record['seed']}.gif")
+        rollout_gif(rollout, self.root / record["task"] / record["method"] / f"{kind}-seed-{record['seed']}.gif")
 
 
 # ----------------------------------------------------------------------------------------------
