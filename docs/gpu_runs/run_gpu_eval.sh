@@ -8,7 +8,7 @@
 # Idempotent while the machine stays warm: a second call skips the set-up, the GPU jobs already done and the episodes
 # already stored under /tmp/eval, and copies everything done so far to $OUT.
 # Carries, in calls in quick succession (the machine stays warm 30 s between calls): .gpu-e1/part00, .gpu-e2/part01,
-# .gpu-e3/part02 (the Warp/Newton wheels of docs/gpu_runs/prepare_batch_bundle.sh; each call only runs
+# .gpu-e3/part02 (the Warp/Newton wheels of docs/gpu_runs/prepare_eval_bundle.sh; each call only runs
 # `mkdir -p /tmp/p && cp .gpu-eN/part0* /tmp/p/`), then .gpu-e4 (bundle.sha and the other wheels for Python 3.12:
 # flax, optax, orbax-checkpoint, treescope, trimesh, mujoco, mujoco-mjx, matplotlib, hydra-core, ... ) with this script.
 REPO=$(pwd)
