@@ -47,6 +47,30 @@ def test_committed_checkpoint_beats_xyz_baseline(model, eval_set):
         assert r["model"][split]["within"] > r["xyz"][split]["within"] + MIN_MARGIN, (split, r)
 
 
+def test_gpu_recipe_checkpoint_loads_and_beats_xyz_baseline(eval_set):
+    # The short GPU run of the task-family recipe (docs/dense.md "Results"), shipped beside the default.
+    gpu = dense.load_model(checkpoint.DEFAULT_CHECKPOINT.parent / "sim_gpu_xyz")
+    assert gpu.config.sampler == "blocked" and not gpu.config.normal_features
+    r = evaluate.evaluate_methods({"xyz": "xyz", "gpu": gpu}, eval_set, progress=False)
+    for split in ("seen", "novel"):
+        assert r["gpu"][split]["within"] > r["xyz"][split]["within"] + MIN_MARGIN, (split, r)
+
+
+def test_samples_with_no_visible_point_take_part_in_no_pair(eval_set):
+    # A state the cameras saw none of (e.g. the bag lifted out of view) must not stop the evaluation.
+    blind = {k: {f: v.copy() for f, v in split.items()} for k, split in eval_set.items()}
+    blind["test_seen"]["mask"][1] = False
+    blind["test_novel"]["mask"][0] = False
+    with pytest.warns(UserWarning, match="1 test_seen and 1 test_novel samples have no visible object point"):
+        pairs = evaluate.eval_pairs(blind)
+    used = {(a, i) for a, i, _, _ in sum(pairs.values(), [])} | {(b, j) for _, _, b, j in sum(pairs.values(), [])}
+    assert ("test_seen", 1) not in used and ("test_novel", 0) not in used
+    assert len(pairs["novel"]) == blind["test_novel"]["mask"].shape[0] - 1
+    with pytest.warns(UserWarning):
+        r = evaluate.evaluate_methods({"xyz": "xyz"}, blind, progress=False)
+    assert r["xyz"]["seen"]["points"] > 0 and np.isfinite(r["xyz"]["novel"]["within"])
+
+
 def test_keypoint_tracker(model, eval_set):
     s = eval_set["test_seen"]
     ref, cur = s["points"][0][s["mask"][0]], s["points"][1][s["mask"][1]]

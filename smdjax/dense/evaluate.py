@@ -18,6 +18,7 @@ space).
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -33,18 +34,29 @@ MATCH_TOL = 0.05
 
 
 def eval_pairs(dataset: dict, max_pairs: int | None = None) -> dict[str, list[tuple]]:
-    """``{"seen": [(split, i, split, j)], "novel": [...]}`` sample pairs (deterministic)."""
-    seen_split = dataset["test_seen"]
+    """``{"seen": [(split, i, split, j)], "novel": [...]}`` sample pairs (deterministic).
+
+    Samples whose cloud has no point of the object (``mask`` all false: the cameras saw none of it)
+    take part in no pair, since they have no point to match; a warning names how many there were.
+    """
+    seen_split, novel = dataset["test_seen"], dataset["test_novel"]
+    seen_ok, novel_ok = seen_split["mask"].any(axis=1), novel["mask"].any(axis=1)
+    if not (seen_ok.all() and novel_ok.all()):
+        warnings.warn(
+            f"dense evaluation: {int((~seen_ok).sum())} test_seen and {int((~novel_ok).sum())} test_novel "
+            "samples have no visible object point and take part in no pair",
+            stacklevel=2,
+        )
     pairs = {"seen": [], "novel": []}
     obj = seen_split["object_id"]
     for o in np.unique(obj):
-        idx = np.flatnonzero(obj == o)
+        idx = np.flatnonzero((obj == o) & seen_ok)
         for a, b in zip(idx[:-1], idx[1:]):
             pairs["seen"].append(("test_seen", int(a), "test_seen", int(b)))
-    novel = dataset["test_novel"]
-    for j in range(novel["points"].shape[0]):
+    for j in np.flatnonzero(novel_ok):
+        j = int(j)
         fam = novel["family_id"][j]
-        cands = np.flatnonzero(seen_split["family_id"] == fam)
+        cands = np.flatnonzero((seen_split["family_id"] == fam) & seen_ok)
         if cands.size:
             pairs["novel"].append(("test_seen", int(cands[j % cands.size]), "test_novel", j))
     if max_pairs is not None:
