@@ -1,5 +1,6 @@
-# The committed checkpoint's recipe (one GPU device call, docs/dense.md "Training"):
+# The GPU recipe on the task families (docs/dense.md "Training"), one device call after the simulated states:
 #   python experiments/dense_gpu_job.py --config experiments/conf/dense/train_sim_gpu.yaml --out OUT --workers 14
+# (docs/gpu_runs/run_gpu_dense_sim.sh: the states, this job and the held-out evaluation on a lent machine).
 # or with Hydra (one variant): python experiments/train_dense.py --config-name train_sim_gpu
 # The four task families' own objects (task seeds 0-23; held-out development objects 900-902), in
 # procedural task-like states and in states simulated by the project's simulator (task seeds 0-2,
@@ -39,9 +40,9 @@ train:
     sim_views: 6
   teacher_network: {preset: small, canonical_frame: false, normal_features: true, sampler: blocked}
   student_network: {preset: small, canonical_frame: false, normal_features: true, sampler: blocked}
-  teacher: {steps: 3000, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 15}
-  distill: {steps: 2000, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 8}
-  finetune: {steps: 12000, batch_size: 8, learning_rate: 0.001, warmup_steps: 100, max_seconds: 80}
+  teacher: {steps: 3000, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 45}
+  distill: {steps: 2000, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 30}
+  finetune: {steps: 12000, batch_size: 8, learning_rate: 0.001, warmup_steps: 100, max_seconds: 200}
   loss:
     temperature: 0.1
     num_queries: 128
