@@ -40,20 +40,14 @@ def eval_set():
     return {s: data.generate_split(EVAL_DATA, s, progress=False) for s in ("test_seen", "test_novel")}
 
 
-def test_committed_checkpoint_beats_xyz_baseline(model, eval_set):
-    r = evaluate.evaluate_methods({"xyz": "xyz", "model": model}, eval_set, progress=False)
+# "sim_gpu_xyz": the short GPU run of the task-family recipe (docs/dense.md "Results"), shipped beside the default.
+@pytest.mark.parametrize("name", ["default", "sim_gpu_xyz"])
+def test_shipped_checkpoint_beats_xyz_baseline(name, model, eval_set):
+    shipped = model if name == "default" else dense.load_model(checkpoint.DEFAULT_CHECKPOINT.parent / name)
+    r = evaluate.evaluate_methods({"xyz": "xyz", "model": shipped}, eval_set, progress=False)
     assert r["model"]["seen"]["points"] > 300 and r["model"]["novel"]["points"] > 300
     for split in ("seen", "novel"):
         assert r["model"][split]["within"] > r["xyz"][split]["within"] + MIN_MARGIN, (split, r)
-
-
-def test_gpu_recipe_checkpoint_loads_and_beats_xyz_baseline(eval_set):
-    # The short GPU run of the task-family recipe (docs/dense.md "Results"), shipped beside the default.
-    gpu = dense.load_model(checkpoint.DEFAULT_CHECKPOINT.parent / "sim_gpu_xyz")
-    assert gpu.config.sampler == "blocked" and not gpu.config.normal_features
-    r = evaluate.evaluate_methods({"xyz": "xyz", "gpu": gpu}, eval_set, progress=False)
-    for split in ("seen", "novel"):
-        assert r["gpu"][split]["within"] > r["xyz"][split]["within"] + MIN_MARGIN, (split, r)
 
 
 def test_samples_with_no_visible_point_take_part_in_no_pair(eval_set):

@@ -1,6 +1,7 @@
 # Sourced by the GPU chain scripts (run from the repository root on the device): once per machine, joins the three
 # carried parts of the Warp/Newton bundle (/tmp/p/part00..02), checks it against .gpu-e4/bundle.sha, unpacks it and the
-# other wheels of .gpu-e4 into /tmp/site and copies the package to /tmp/pkg (kernels and scenes inside it, as installed).
+# other wheels of .gpu-e4 into /tmp/site and copies the package to /tmp/pkg (kernels and scenes inside it, as installed);
+# every call then writes the machine's GPU, CPU and package versions to $OUT/machine.txt.
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/pkg:/tmp/site
 if [ ! -f /tmp/setup.done ]; then
   (cd /tmp/p && cat part00 part01 part02 > bundle.tar)
@@ -11,3 +12,5 @@ if [ ! -f /tmp/setup.done ]; then
   mkdir -p /tmp/pkg && cp -r smdjax /tmp/pkg/ && cp -r kernels /tmp/pkg/smdjax/kernels && cp -r scenes /tmp/pkg/smdjax/scenes
   touch /tmp/setup.done
 fi
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; lscpu | grep -E "Model name|^CPU\(s\)|Flags" | cut -c1-300
+  python -c "import sys, jax, warp, newton, flax; print(sys.version.split()[0], 'jax', jax.__version__, 'warp', warp.__version__, 'newton', newton.__version__, 'flax', flax.__version__, jax.devices())"; } > $OUT/machine.txt 2>&1

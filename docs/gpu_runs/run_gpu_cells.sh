@@ -18,10 +18,8 @@ SLOTS=${SLOTS:-14}
 SEEDS=${SEEDS:-"$(seq 10000 10019)"}
 CELLS=${CELLS:-"sampling:racket unigarment:racket"}   # method:task, cell after cell (longest first helps)
 JOBS=${JOBS:-"$(for c in $CELLS; do for s in $SEEDS; do echo "${c%%:*} ${c##*:} $s"; done; done)"}
-. docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine
+. docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine; $OUT/machine.txt
 mkdir -p /tmp/eval /tmp/gpu && touch /tmp/eval/done.txt
-{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; lscpu | grep -E "Model name|^CPU\(s\)|Flags" | cut -c1-300
-  python -c "import sys, jax, warp, newton, flax; print(sys.version.split()[0], 'jax', jax.__version__, 'warp', warp.__version__, 'newton', newton.__version__, 'flax', flax.__version__, jax.devices())"; } > $OUT/machine.txt 2>&1
 if [ ! -f /tmp/started ]; then
   echo "$JOBS" > /tmp/jobs.txt
   cat > /tmp/episode.sh <<'EOF'

@@ -16,10 +16,8 @@
 REPO=$(pwd)
 CALL_S=${CALL_S:-560}
 CONFIG=${CONFIG:-experiments/conf/dense/train_sim_gpu.yaml}
-. docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine
+. docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine; $OUT/machine.txt
 mkdir -p /tmp/dj/logs
-{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; lscpu | grep -E "Model name|^CPU\(s\)" | cut -c1-200
-  python -c "import sys, jax, warp, newton, flax; print(sys.version.split()[0], 'jax', jax.__version__, 'warp', warp.__version__, 'newton', newton.__version__, 'flax', flax.__version__, jax.devices())"; } > $OUT/machine.txt 2>&1
 if [ ! -f /tmp/dj/started ]; then
   cat > /tmp/dj/all.sh <<EOF
 cd "$REPO"

@@ -17,10 +17,8 @@ EVAL_TASKS=${EVAL_TASKS:-"book peanuts"}
 SEEDS=${SEEDS:-"$(seq 10000 10019)"}
 SLOTS=${SLOTS:-13}
 JOBS=${JOBS:-"$(for s in $SEEDS; do for t in $EVAL_TASKS; do echo "$t $s"; done; done)"}   # lines "task seed"
-. docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine
+. docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine; $OUT/machine.txt
 mkdir -p $OUT/logs /tmp/eval /tmp/gpu
-{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; lscpu | grep -E "Model name|^CPU\(s\)"
-  python -c "import sys, jax, warp, newton, flax; print(sys.version.split()[0], 'jax', jax.__version__, 'warp', warp.__version__, 'newton', newton.__version__, 'flax', flax.__version__, jax.devices())"; } > $OUT/machine.txt 2>&1
 gpu_jobs() {
   if [ ! -f /tmp/gpu/main.done ]; then
     t0=$(date +%s)

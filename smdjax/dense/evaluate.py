@@ -53,8 +53,7 @@ def eval_pairs(dataset: dict, max_pairs: int | None = None) -> dict[str, list[tu
         idx = np.flatnonzero((obj == o) & seen_ok)
         for a, b in zip(idx[:-1], idx[1:]):
             pairs["seen"].append(("test_seen", int(a), "test_seen", int(b)))
-    for j in np.flatnonzero(novel_ok):
-        j = int(j)
+    for j in np.flatnonzero(novel_ok).tolist():
         fam = novel["family_id"][j]
         cands = np.flatnonzero((seen_split["family_id"] == fam) & seen_ok)
         if cands.size:
