@@ -30,6 +30,11 @@ class ClothMesh:
       family: family name (``"bag"``, ``"shirt"``, ``"backpack"``).
       springs: ``(S, 2)`` int32 vertex pairs joined by springs at their rest distance (padding
         between layers, stitches); the simulator adds them to the cloth.
+      skeleton_template: ``(S, 3)`` the template coordinates that the skeleton points stand for
+        across the family, or ``None``: those of the skeleton vertices. The skeleton is snapped to
+        vertices, so objects meshed at different resolutions put their k-th skeleton vertex at
+        different template coordinates; a family-wide set (for instance one reference object's)
+        keeps the k-th points of two objects the same point of the family.
     """
 
     vertices: np.ndarray
@@ -39,6 +44,13 @@ class ClothMesh:
     regions: dict
     family: str
     springs: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), np.int32))
+    skeleton_template: np.ndarray | None = None
+
+    def skeleton_coordinates(self) -> np.ndarray:
+        """``(S, 3)`` the family template coordinates of the skeleton points (see ``skeleton_template``)."""
+        if self.skeleton_template is not None:
+            return np.asarray(self.skeleton_template, np.float64)
+        return np.asarray(self.template, np.float64)[np.asarray(self.skeleton)]
 
     @property
     def num_vertices(self) -> int:

@@ -92,17 +92,25 @@ def template_counterparts(demo, demo_q, novel, points: np.ndarray, layers: np.nd
     [m] (on the layer ``layers (K,)``), the demonstration object at ``demo_q (P, 3)``."""
     d_faces, n_faces = np.asarray(demo.scene.cloth.faces), np.asarray(novel.scene.cloth.faces)
     d_tmpl, n_tmpl = np.asarray(demo.deformable_template), np.asarray(novel.deformable_template)
-    tris, barys = [], []
+    uvw = []
     for p, layer in zip(np.asarray(points), np.asarray(layers)):
         ids = _layer_faces(d_tmpl, d_faces, layer)
         t, b, _ = closest_surface_points(demo_q, d_faces[ids], p[None])
-        uvw = surface_positions(d_tmpl, d_faces[ids], t, b)[0]
-        nid = _layer_faces(n_tmpl, n_faces, layer)
-        # the point of the execution mesh whose template coordinates are nearest (in the template's space)
-        nt, nb, _ = closest_surface_points(n_tmpl, n_faces[nid], uvw[None])
-        tris.append(nid[nt[0]])
-        barys.append(nb[0])
-    return np.asarray(tris, np.int64), np.asarray(barys)
+        uvw.append(surface_positions(d_tmpl, d_faces[ids], t, b)[0])
+    return template_surface_points(n_tmpl, n_faces, np.asarray(uvw).reshape(-1, 3), layers)
+
+
+def template_surface_points(template: np.ndarray, faces: np.ndarray, coords: np.ndarray, layers: np.ndarray):
+    """The surface points ``(triangle (K,), barycentric (K, 3))`` of a mesh with vertex template
+    coordinates ``template (V, 3)`` and ``faces (F, 3)`` whose template coordinates are nearest (in the
+    template's space) to ``coords (K, 3)``, each searched on the faces of its layer ``layers (K,)``."""
+    tris, barys = [], []
+    for uvw, layer in zip(np.asarray(coords), np.asarray(layers)):
+        ids = _layer_faces(template, faces, layer)
+        t, b, _ = closest_surface_points(template, np.asarray(faces)[ids], uvw[None])
+        tris.append(ids[t[0]])
+        barys.append(b[0])
+    return np.asarray(tris, np.int64), np.asarray(barys).reshape(-1, 3)
 
 
 def rigid_counterparts(demo_surface: np.ndarray, novel_surface: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -99,3 +99,25 @@ def test_task_level_states_lie_on_the_table_and_use_task_cameras():
         m = s["mask"]
         assert m.sum() > 100 and np.all(s["points"][m][:, 2] > -0.02)
         assert np.median(np.linalg.norm(s["points"][m] - s["true_points"][m], axis=-1)) < 0.01
+
+
+def test_skeleton_labels_follow_the_family_coordinates_not_the_snapped_vertices():
+    """Two bags meshed at different resolutions snap their k-th skeleton vertex to different template
+    coordinates; with the family's coordinates the labelled k-th point is the same point of both."""
+    import dataclasses
+
+    from smdjax.scenes.cloth import make_pocket
+
+    ref = make_pocket(0.30, 0.25, 7, 6, skeleton_shape=(5, 4))
+    fine = make_pocket(0.30, 0.265, 8, 7, skeleton_shape=(5, 4))
+    coords = ref.template[ref.skeleton]
+    assert np.abs(fine.template[fine.skeleton] - coords).max() > 0.05  # snapping moved them
+    cfg = data.DataConfig(num_points=2048, image_width=96, image_height=96)
+    labelled = dataclasses.replace(fine, skeleton_template=coords)
+    np.testing.assert_array_equal(labelled.skeleton_coordinates(), coords)
+    np.testing.assert_array_equal(fine.skeleton_coordinates(), fine.template[fine.skeleton])
+    s = data.observe_state(labelled, fine.vertices, np.random.default_rng(0), cfg, top_down=True)
+    k = np.flatnonzero(s["skeleton_valid"][: len(coords)])
+    assert k.size >= 10  # the top layer is seen from above
+    got = s["template"][s["skeleton_index"][k]]
+    assert np.abs(got - coords[k]).max(axis=1).max() < 0.05  # the family's point, not the vertex's

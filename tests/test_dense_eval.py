@@ -33,3 +33,39 @@ def test_reduced_eval_prints_the_table_and_the_last_line(capsys, tmp_path):
     assert model5 > xyz5 + 0.1, row  # the dense model beats nearest-neighbour xyz on held-out bags
     assert row["rigid"]["registration"][2] > 0.9, row  # tool keypoints within 10% of the diagonal
     assert (tmp_path / "e.json").is_file()
+
+
+def test_keypoint_truth_is_the_template_point_on_meshes_of_any_resolution():
+    """The truth of a demonstration keypoint on a target is the target's surface point at the
+    keypoint's template coordinates (the target's own k-th skeleton vertex lies elsewhere when its
+    mesh resolution differs); on a mesh of the same resolution it is that vertex."""
+    from smdjax.scenes.cloth import make_pocket
+
+    from smdjax.scoring import surface_positions, template_surface_points
+
+    demo = make_pocket(0.30, 0.25, 7, 6, skeleton_shape=(5, 4))
+    target = make_pocket(0.30, 0.265, 8, 7, skeleton_shape=(5, 4))
+    coords = demo.template[demo.skeleton]
+    tris, barys = template_surface_points(target.template, target.faces, coords, coords[:, 2])
+    np.testing.assert_allclose(surface_positions(target.template, target.faces, tris, barys), coords, atol=1e-9)
+    own = target.vertices[target.skeleton]
+    assert np.linalg.norm(surface_positions(target.vertices, target.faces, tris, barys) - own, axis=1).max() > 0.02
+    tris, barys = template_surface_points(demo.template, demo.faces, coords, coords[:, 2])
+    np.testing.assert_allclose(surface_positions(demo.vertices, demo.faces, tris, barys), demo.vertices[demo.skeleton],
+                               atol=1e-9)  # fmt: skip
+
+
+def test_held_out_truth_uses_template_coordinates_for_the_peanuts_bag_of_another_resolution():
+    """Peanuts seed 10001 is meshed 8 x 7 (seed 0: 7 x 6): the measured case of the fix."""
+    from smdjax.tasks import get_task
+
+    demo, novel = get_task("peanuts").build({}, 0), get_task("peanuts").build({}, 10001)
+    assert novel.scene.cloth.num_particles != demo.scene.cloth.num_particles
+    q_demo, q = demo.scene.initial_positions(), novel.scene.initial_positions()
+    truth = K.skeleton_counterparts(demo, q_demo, novel)(q[: novel.scene.cloth.num_particles])
+    own = q[np.asarray(novel.deformable_skeleton)]
+    assert np.median(np.linalg.norm(truth - own, axis=1)) > 0.015
+    same = get_task("peanuts").build({}, 10000)
+    q_same = same.scene.initial_positions()
+    truth = K.skeleton_counterparts(demo, q_demo, same)(q_same[: same.scene.cloth.num_particles])
+    np.testing.assert_allclose(truth, q_same[np.asarray(same.deformable_skeleton)], atol=1e-6)

@@ -35,6 +35,7 @@ it is never half-read. Writes go to a temporary folder renamed into place.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -49,8 +50,9 @@ from smdjax import observe as obs_lib
 from smdjax.scenes import backpack as backpack_lib
 from smdjax.scenes import shirt as shirt_lib
 from smdjax.scenes.cloth import ClothMesh, make_pocket
+from smdjax.scoring import surface_positions, template_surface_points
 
-GENERATOR_VERSION = "smdjax.dense.data/3"
+GENERATOR_VERSION = "smdjax.dense.data/4"
 SPLITS = ("flat", "mild", "train", "test_seen", "test_novel")
 FAMILIES = ("bag", "shirt", "backpack")
 # Families whose objects are a task's own deformable (``task.build(config, seed)``), with its rigid
@@ -58,6 +60,8 @@ FAMILIES = ("bag", "shirt", "backpack")
 TASK_FAMILIES = ("racket", "peanuts", "hanger", "book")
 # First task seed of the held-out ("novel") objects of a task family (development seeds < 1000).
 NOVEL_TASK_SEED = 900
+# The task seed whose skeleton defines a task family's skeleton coordinates (the demonstration's).
+REFERENCE_TASK_SEED = 0
 # Padded length of the skeleton arrays (largest family skeleton: the bag's 2 x 8 x 5 = 80).
 MAX_SKELETON = 80
 # An observed point stands for a skeleton vertex when its noise-free position is this close [m].
@@ -494,12 +498,14 @@ def observe_state(
     skel = np.zeros(MAX_SKELETON, np.int32)
     valid = np.zeros(MAX_SKELETON, bool)
     if m:
-        # Nearest in template space (keeps the two layers apart), then checked in metres.
-        s = min(len(mesh.skeleton), MAX_SKELETON)
-        sk = mesh.skeleton[:s]
-        dt = np.linalg.norm(mesh.template[sk][:, None, :] - out["template"][None, :m, :], axis=-1)
+        # Nearest in template space to the family's skeleton coordinates (keeps the two layers
+        # apart and the k-th point the same point on every object), then checked in metres.
+        coords = mesh.skeleton_coordinates()[:MAX_SKELETON]
+        s = coords.shape[0]
+        dt = np.linalg.norm(coords[:, None, :] - out["template"][None, :m, :], axis=-1)
         nearest = np.argmin(dt, axis=1)
-        dx = np.linalg.norm(vertices[sk] - out["true_points"][nearest], axis=-1)
+        tris, barys = template_surface_points(mesh.template, faces, coords, coords[:, 2])
+        dx = np.linalg.norm(surface_positions(vertices, faces, tris, barys) - out["true_points"][nearest], axis=-1)
         skel[:s] = nearest
         valid[:s] = (dx < SKELETON_VISIBLE_TOL) & (dt[np.arange(s), nearest] < SKELETON_TEMPLATE_TOL)
     out["skeleton_index"] = skel
@@ -525,8 +531,22 @@ def task_object(task: str, seed: int):
         skeleton=np.asarray(inst.deformable_skeleton, np.int32),
         regions=dict(inst.regions),
         family=task,
+        skeleton_template=reference_skeleton_coordinates(task),
     )
     return mesh, inst
+
+
+@functools.cache
+def reference_skeleton_coordinates(task: str) -> np.ndarray:
+    """``(S, 3)`` a task family's skeleton in template coordinates: those of task seed
+    :data:`REFERENCE_TASK_SEED`'s skeleton vertices (the evaluation's demonstration object), so the
+    k-th skeleton point of every object of the family is the same point whatever its mesh resolution."""
+    from smdjax.tasks import get_task
+
+    inst = get_task(task).build({}, REFERENCE_TASK_SEED)
+    coords = np.asarray(inst.deformable_template, np.float64)[np.asarray(inst.deformable_skeleton)]
+    coords.setflags(write=False)
+    return coords
 
 
 def _object_list(config: DataConfig):

@@ -5,9 +5,14 @@ seed ``demo_seed``, at rest) is seen by the task cameras, and its deformable ske
 tool's keypoints K_r) are transferred to held-out instances (seeds >= 10000) in states simulated
 by the project's simulator (:mod:`smdjax.dense.sim_states`: pinch-drag, drop, lifted by robot A's
 grasp, the tool pushed inside), each seen by the same cameras with the tool and loose particles
-in the way. Errors are distances [m] to the simulated truth (the skeleton particles; for the
-tool, the same mesh vertices: every tool of a family has the same mesh topology), counted within
-2.5 / 5 / 10% of the target's bounding-box diagonal.
+in the way. Errors are distances [m] to the simulated truth, counted within 2.5 / 5 / 10% of the
+target's bounding-box diagonal. The truth of a deformable keypoint is the target's surface point at
+the demonstration keypoint's family template coordinates (:func:`smdjax.scoring.template_counterparts`,
+the truth the episode scoring uses), not the target's own skeleton particle of the same index: the
+skeleton is snapped to mesh vertices, so two instances meshed at different resolutions have their
+k-th skeleton particles at different template coordinates (peanuts bag seed 0, 6 cells across:
+v = 0.333; seed 10001, 7 cells: v = 0.429, 2.5 cm apart). For the tool, the same mesh vertices
+(every tool of a family has the same mesh topology).
 
 Methods: ``model`` (:func:`smdjax.dense.transfer_keypoints`) and ``xyz`` (the same placement with
 matches by nearest neighbour after centring and scaling both clouds into the unit ball); for the
@@ -180,6 +185,7 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
             inst = get_task(task).build({}, int(seed))
             states = load_eval_states(task, int(seed), None if cfg.states_dir is None else Path(cfg.states_dir))
             n_cloth = inst.scene.cloth.num_particles
+            truth_at = skeleton_counterparts(demo, dq, inst)
             tool = observe_tool(inst, cameras, rng)
             rv = np.asarray(inst.scene.rigid.mesh_vertices, np.float64)[rigid_ids]
             rdiag = float(np.linalg.norm(np.ptp(np.asarray(inst.scene.rigid.mesh_vertices), axis=0)))
@@ -190,7 +196,7 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
             for i in _state_subset(states["q"].shape[0], cfg.max_states):
                 q, pose = states["q"][i], states["rigid_pose"][i]
                 cloud = observe_scene(inst, q, pose, cameras, rng)
-                truth = q[np.asarray(inst.deformable_skeleton)]
+                truth = truth_at(q[:n_cloth])
                 diag = float(np.linalg.norm(np.ptp(q[:n_cloth], axis=0)))
                 emb = embed_batch(model, [src_cloud, cloud], camera_centres=centres)
                 res = transfer_keypoints(model, src_cloud, src_kp, cloud, warn=False, camera_centres=centres,
@@ -207,6 +213,21 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
         out[task] = {side: {k: np.concatenate(v) for k, v in d.items()} for side, d in acc.items()}
         out[task]["states"] = count
     return out
+
+
+def skeleton_counterparts(demo, demo_q: np.ndarray, novel):
+    """The truth of the demonstration's skeleton keypoints on ``novel``: a function of the novel
+    deformable's particle positions ``(P, 3)`` [m] returning ``(K, 3)`` [m], the surface points with
+    the family template coordinates of the demonstration's skeleton vertices (on their layers).
+    ``demo_q (P_demo, 3)`` [m]: the demonstration object at rest."""
+    from smdjax.scoring import surface_positions, template_counterparts
+
+    skeleton = np.asarray(demo.deformable_skeleton)
+    layers = np.asarray(demo.deformable_template)[skeleton, 2]
+    n_demo = demo.scene.cloth.num_particles
+    tris, barys = template_counterparts(demo, demo_q[:n_demo], novel, demo_q[skeleton], layers)
+    faces = np.asarray(novel.scene.cloth.faces)
+    return lambda q: surface_positions(q, faces, tris, barys)
 
 
 def _state_subset(count: int, limit: int | None) -> np.ndarray:
