@@ -33,6 +33,11 @@ def test_reduced_eval_prints_the_table_and_the_last_line(capsys, tmp_path):
     assert model5 > xyz5 + 0.1, row  # the dense model beats nearest-neighbour xyz on held-out bags
     assert row["rigid"]["registration"][2] > 0.9, row  # tool keypoints within 10% of the diagonal
     assert (tmp_path / "e.json").is_file()
+    # the per-kind table: max_states=3 of 16 picks the first, a middle and the last state (3 kinds)
+    kinds = rec["kinds"]["racket"]
+    assert sum(v["keypoints"] for v in kinds.values()) == 3 * 40 and len(kinds) == 3
+    assert all(0.0 <= v["model"] <= 1.0 for v in kinds.values())
+    assert any(line.startswith("| racket bag | ") and line.count(" / ") == 2 * 3 for line in lines)
 
 
 def test_keypoint_truth_is_the_template_point_on_meshes_of_any_resolution():

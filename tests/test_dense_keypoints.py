@@ -9,7 +9,7 @@ import pytest
 
 import smdjax.dense as dense
 from smdjax.dense import calibration, ops
-from smdjax.dense.matching import displacement_positions
+from smdjax.dense.matching import displacement_positions, drop_hidden_to_lowest_surface
 from smdjax.dense.network import TINY_CONFIG, make_network
 from smdjax.dense.rigid import transfer_rigid_keypoints
 from smdjax.geometry import farthest_point_sampling
@@ -78,6 +78,27 @@ def test_displacement_placement_follows_a_translation_and_ignores_one_wrong_matc
     pos, spread = displacement_positions(src, kps, idx, np.ones(400), tgt, 0.3)
     np.testing.assert_allclose(pos, kps + shift, atol=1e-5)
     np.testing.assert_allclose(spread, 0.0, atol=1e-5)
+
+
+def test_hidden_keypoints_drop_to_a_lower_surface_seen_through_a_gap():
+    """A bag's top layer lifted 6 cm over its bottom layer at x < 0 (bottom seen there) and lying on it
+    at x > 0: the hidden keypoint under the lifted part takes the bottom's height, the one under the
+    resting part and the seen one keep theirs."""
+    g = np.stack(np.meshgrid(np.linspace(-0.2, 0.2, 41), np.linspace(-0.1, 0.1, 21)), -1).reshape(-1, 2)
+    top = np.column_stack([g, np.where(g[:, 0] < 0, 0.07, 0.012)])
+    bottom = np.column_stack([g[g[:, 0] < -0.05], np.full((g[:, 0] < -0.05).sum(), 0.01)])
+    target = np.concatenate([top, bottom]).astype(np.float32)
+    displaced = np.array([[-0.1, 0.0, 0.07], [0.1, 0.0, 0.012], [-0.1, 0.05, 0.07]], np.float32)
+    hidden = np.array([True, True, False])
+    out = drop_hidden_to_lowest_surface(displaced, hidden, target)
+    np.testing.assert_allclose(out[0], [-0.1, 0.0, 0.01], atol=1e-6)
+    np.testing.assert_allclose(out[1:], displaced[1:], atol=1e-7)
+
+
+def test_transfer_rejects_an_unknown_hidden_rule():
+    model = make_network(TINY_CONFIG)
+    with pytest.raises(ValueError, match="hidden must be one of"):
+        dense.transfer_keypoints(model, _cloud(64), _cloud(2), _cloud(64), hidden="below")
 
 
 def _box_cloud(half, n, seed):

@@ -49,7 +49,8 @@ TOOL_NAME = {"racket": "racket", "peanuts": "scoop", "hanger": "hanger", "book":
 class KeypointEvalConfig:
     """Attributes: tasks; demo_seed (the demonstration instance, at rest); seeds (held-out
     instances); states_dir (cached states, default the committed ones); max_states (per instance,
-    evenly spaced over the kinds; None: all); observation_seed."""
+    evenly spaced over the kinds; None: all); observation_seed; hidden (the placement of keypoints
+    hidden in the demonstration, ``transfer_keypoints(hidden=...)``)."""
 
     tasks: tuple[str, ...] = sim_states.TASKS
     demo_seed: int = 0
@@ -57,6 +58,7 @@ class KeypointEvalConfig:
     states_dir: str | None = None
     max_states: int | None = None
     observation_seed: int = 0
+    hidden: str = "surface"
 
 
 def write_eval_states(tasks, seeds, directory: Path = EVAL_STATES_DIR, cache_dir=None) -> Path:
@@ -200,7 +202,7 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
                 diag = float(np.linalg.norm(np.ptp(q[:n_cloth], axis=0)))
                 emb = embed_batch(model, [src_cloud, cloud], camera_centres=centres)
                 res = transfer_keypoints(model, src_cloud, src_kp, cloud, warn=False, camera_centres=centres,
-                                         embeddings=emb)  # fmt: skip
+                                         embeddings=emb, hidden=cfg.hidden)  # fmt: skip
                 ones = np.ones(src_cloud.shape[0])
                 base, _ = displacement_positions(src_cloud, src_kp, xyz_matches(src_cloud, cloud), ones, cloud,
                                                  SUPPORT_FRACTION * _diag(src_cloud))  # fmt: skip
@@ -208,7 +210,8 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
                 add("deformable", model=np.linalg.norm(res.positions - truth, axis=1),
                     xyz=np.linalg.norm(base - truth, axis=1), diag=np.full(truth.shape[0], diag),
                     confidence=res.confidence, score=res.score, cycle=res.cycle_error / _diag(src_cloud),
-                    spread=res.spread / _diag(src_cloud), hidden=hidden)  # fmt: skip
+                    spread=res.spread / _diag(src_cloud), hidden=hidden,
+                    kind=np.full(truth.shape[0], int(states["kind"][i])))  # fmt: skip
                 count += 1
         out[task] = {side: {k: np.concatenate(v) for k, v in d.items()} for side, d in acc.items()}
         out[task]["states"] = count
@@ -278,6 +281,44 @@ def format_table(summ: dict) -> str:
     return "\n".join(lines)
 
 
+def kind_summary(results: dict) -> dict:
+    """``{task: {kind: {"keypoints", "model", "seen", "hidden"}}}``: the dense model's share within 5% of
+    the diagonal per simulated state kind (:data:`smdjax.dense.sim_states.KINDS`), over all its
+    keypoints and split by whether the keypoint is seen in the demonstration's cloud (``None``: none)."""
+    out = {}
+    for task, r in results.items():
+        d = r["deformable"]
+        ok = d["model"] <= 0.05 * d["diag"]
+        out[task] = {}
+        for k, name in enumerate(sim_states.KINDS):
+            sel = d["kind"] == k
+            if not sel.any():
+                continue
+            hid = d["hidden"][sel] > 0.5
+            out[task][name] = {"keypoints": int(sel.sum()), "model": float(ok[sel].mean()),
+                               "seen": _share(ok[sel], ~hid), "hidden": _share(ok[sel], hid)}  # fmt: skip
+    return out
+
+
+def _share(ok: np.ndarray, sel: np.ndarray) -> float | None:
+    return float(ok[sel].mean()) if sel.any() else None
+
+
+def format_kind_table(kinds: dict) -> str:
+    """Markdown table of :func:`kind_summary`: within 5%, all / seen in the demo / hidden in the demo."""
+    names = [k for k in sim_states.KINDS if any(k in v for v in kinds.values())]
+    lines = ["| family | " + " | ".join(f"{k}: all / seen / hidden" for k in names) + " |",
+             "|---|" + "---|" * len(names)]  # fmt: skip
+
+    def f(x):
+        return "-" if x is None else f"{x:.2f}"
+
+    for task, row in kinds.items():
+        cells = [" / ".join(f(row[k][m]) for m in ("model", "seen", "hidden")) if k in row else "-" for k in names]
+        lines.append(f"| {sim_states.TASK_FAMILY[task]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def worst_family_line(summ: dict) -> str:
     """``worst family within 5% of the diagonal: 0.NN (<family>)`` over the deformable families."""
     task = min(summ, key=lambda t: summ[t]["deformable"]["model"][1])
@@ -306,15 +347,26 @@ def format_reliability(rows: list[dict], threshold: float | None) -> str:
 
 
 def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000, 10001, 10002),
-        max_states=None, output=None, progress=True) -> dict:  # fmt: skip
+        max_states=None, output=None, progress=True, hidden="surface", states_dir=None) -> dict:  # fmt: skip
     """Entry point of ``experiments/eval_dense.py``: evaluate, print the tables, write JSON.
 
+    ``states_dir``: ``None`` (the committed held-out states), ``"cache"`` (the
+    :mod:`smdjax.dense.sim_states` cache, simulating what is missing: development seeds) or a folder.
     The last printed line is :func:`worst_family_line`.
     """
     from smdjax.dense.checkpoint import load_model
 
     model = load_model(None if checkpoint in (None, "default") else checkpoint)
-    cfg = KeypointEvalConfig(tuple(tasks), int(demo_seed), tuple(int(s) for s in seeds), None, max_states)
+    from smdjax.dense.matching import HIDDEN_RULES
+
+    if hidden not in HIDDEN_RULES:
+        raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
+    if states_dir == "cache":
+        from smdjax.dense import sim_states as sim_lib
+
+        states_dir = str(sim_lib.default_cache_dir())
+    cfg = KeypointEvalConfig(tuple(tasks), int(demo_seed), tuple(int(s) for s in seeds), states_dir, max_states, 0,
+                             hidden)  # fmt: skip
     results = evaluate_keypoints(model, cfg, progress)
     summ = summary(results)
     rel = reliability(results)
@@ -326,12 +378,16 @@ def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000,
         ok = np.concatenate([r["deformable"]["model"] <= 0.05 * r["deformable"]["diag"] for r in results.values()])
         sel = conf >= threshold
         anchors = {"share_above_threshold": float(sel.mean()), "precision_above_threshold": float(ok[sel].mean())}
-    record = {"checkpoint": str(checkpoint), "config": dataclasses.asdict(cfg), "summary": summ,
+    kinds = kind_summary(results)
+    record = {"checkpoint": str(checkpoint), "config": dataclasses.asdict(cfg), "summary": summ, "kinds": kinds,
               "reliability": rel, "anchor_threshold": threshold, "anchors": anchors}  # fmt: skip
     if output:
         Path(output).parent.mkdir(parents=True, exist_ok=True)
         Path(output).write_text(json.dumps(record, indent=2))
     print(format_table(summ))
+    print()
+    print("dense model, within 5% of the diagonal, per simulated state kind:")
+    print(format_kind_table(kinds))
     print()
     print(format_reliability(rel, threshold))
     if anchors:

@@ -14,7 +14,9 @@ moves by the weighted median of those points' displacements (weights: Gaussian i
 to the keypoint times the match score). A keypoint hidden from the cameras (the bottom layer of a
 bag under the seen top layer) thus moves with the surface above it and keeps its offset from it;
 one wrong match does not move it. ``placement="match"`` is the plain best match of the keypoint's
-own (interpolated) embedding.
+own (interpolated) embedding. ``hidden="lowest"`` (opt-in) places a keypoint hidden in the source on
+the lowest observed target surface under it when the seen layer above it has lifted away
+(:func:`drop_hidden_to_lowest_surface`).
 
 Confidence is never hidden: every keypoint result carries the best-match ``score`` (cosine
 similarity in ``[-1, 1]``), a cycle-consistency error (match forward, then back, distance [m]
@@ -330,6 +332,37 @@ def track_keypoints(
 SUPPORT_FRACTION = 0.08
 #: A keypoint farther than this [m] from every source point counts as hidden in the source.
 HIDDEN_TOL = 0.015
+#: ``hidden="lowest"``: the horizontal radius [m] searched under a hidden keypoint, and how far [m]
+#: below its displaced position the lowest observed point must lie to move it (chosen on the
+#: development seeds 500-501, docs/dense.md "Results").
+LOWEST_RADIUS = 0.03
+LOWEST_DROP = 0.01
+HIDDEN_RULES = ("surface", "lowest")
+
+
+def drop_hidden_to_lowest_surface(positions, hidden, target_points, radius=LOWEST_RADIUS, drop=LOWEST_DROP):
+    """Hidden keypoints moved down onto the lowest observed surface under them.
+
+    A keypoint the source cameras do not see lies under the seen surface (a bag's bottom layer);
+    the displacement placement moves it with that surface. When the seen layer lifts away from it
+    in the target (the opening lifted by a grasp, a tool pushed between the layers), the hidden
+    layer stays on its support, and the cameras may see it through the gap: then the lowest target
+    point within ``radius`` [m] horizontally lies more than ``drop`` [m] below the displaced keypoint,
+    and the keypoint takes that height. World frame, +z up (the task scenes' frame).
+
+    Args:
+      positions: ``(K, 3)`` [m] displaced keypoints; hidden: ``(K,)`` bool (hidden in the source);
+      target_points: ``(M, 3)`` [m].
+
+    Returns:
+      ``(K, 3)`` [m]: the keypoints, the hidden ones lowered where the target shows a lower surface.
+    """
+    out = np.array(positions, np.float32, copy=True)
+    for k in np.flatnonzero(hidden):
+        near = target_points[np.linalg.norm(target_points[:, :2] - out[k, :2], axis=1) < radius]
+        if near.size and near[:, 2].min() < out[k, 2] - drop:
+            out[k, 2] = near[:, 2].min()
+    return out
 
 
 def transfer_keypoints(
@@ -344,6 +377,7 @@ def transfer_keypoints(
     placement: str = "displacement",
     support: float = SUPPORT_FRACTION,
     embeddings=None,
+    hidden: str = "surface",
 ) -> KeypointMatch:
     """Transfer keypoints given as positions on a source cloud to a (novel) target object.
 
@@ -356,12 +390,16 @@ def transfer_keypoints(
         source neighbourhood within ``support`` x the source diagonal, see the module doc) or
         ``"match"`` (the best match of the keypoint's interpolated embedding).
       embeddings: optional precomputed ``(source (N, D), target (M, D))`` embeddings.
+      hidden: keypoints hidden in the source: ``"surface"`` (default: as placed, with the surface
+        above them) or ``"lowest"`` (:func:`drop_hidden_to_lowest_surface` after the placement).
 
     Returns:
       :class:`KeypointMatch` on the target.
     """
     if placement not in ("displacement", "match"):
         raise ValueError(f"placement must be 'displacement' or 'match', got {placement!r}")
+    if hidden not in HIDDEN_RULES:
+        raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
     source_points = np.asarray(source_points, np.float32)
     target_points = np.asarray(target_points, np.float32)
     kps = np.asarray(source_keypoints, np.float32).reshape(-1, 3)
@@ -374,7 +412,7 @@ def transfer_keypoints(
     back, _ = match(tgt_emb[idx], source_points, src_emb)
     cycle = np.linalg.norm(source_points[back] - kps, axis=-1).astype(np.float32)
     diag = _diagonal(source_points)
-    hidden = _hidden(source_points, kps, HIDDEN_TOL)
+    hidden_rule, hidden = hidden, _hidden(source_points, kps, HIDDEN_TOL)
     if placement == "match":
         positions, spread = target_points[idx], np.zeros(kps.shape[0], np.float32)
     else:
@@ -382,6 +420,8 @@ def transfer_keypoints(
         positions, spread = displacement_positions(
             source_points, kps, all_idx, np.clip(all_score, 0.0, 1.0), target_points, support * diag
         )
+    if hidden_rule == "lowest":
+        positions = drop_hidden_to_lowest_surface(positions, hidden, target_points)
     return _finish(model, positions, idx, score, cycle, spread, hidden, diag, threshold, cycle_tol, warn, "transfer")
 
 

@@ -3,7 +3,10 @@
 # checkpoint: "default" (the committed one) or a checkpoint folder. The demonstration instance
 # (demo_seed, at rest) is transferred to the held-out instances `seeds` in their committed simulated
 # states (smdjax/dense/eval_states/); max_states: states per instance, evenly spread over the kinds
-# (6 keeps the run to a few minutes on a 2-core CPU; null: all 16).
+# (6 keeps the run to a few minutes on a 2-core CPU; null: all 16). hidden: the placement of the
+# keypoints hidden in the demonstration, "surface" (the agent's) or "lowest" (docs/dense.md "Results").
+# states_dir: null (the committed held-out states) or "cache" (smdjax.dense.sim_states' cache, simulated
+# when missing: for development seeds, e.g. seeds=[500,501]).
 checkpoint: default
 tasks: [racket, peanuts, hanger, book]
 demo_seed: 0
@@ -11,3 +14,5 @@ seeds: [10000, 10001, 10002]
 max_states: 6
 output: outputs/dense_eval.json
 progress: true
+hidden: surface
+states_dir: null

@@ -5,7 +5,8 @@
 # The four task families' own objects (task seeds 0-23; held-out development objects 900-902), in
 # procedural task-like states and in states simulated by the project's simulator (task seeds 0-2,
 # smdjax.dense.sim_states, cached before the job), seen by the task cameras with the tools in
-# the way. Normal features (oriented towards the cameras) and the blocked (parallel) FPS sampler.
+# the way. Normal features (oriented towards the cameras; dense_gpu_job.py's `xyz` variant turns
+# them off) and the blocked (parallel) FPS sampler. Stage wall-time limits 75 / 50 / 300 s.
 workdir: ${oc.env:HOME}/.cache/smdjax/dense/runs/sim_gpu
 data_dir: null
 stages: [teacher, distill, finetune]
@@ -38,11 +39,12 @@ train:
     camera_jitter: 0.05
     occluder_prob: 0.5
     sim_views: 6
+    sim_seeds: 3
   teacher_network: {preset: small, canonical_frame: false, normal_features: true, sampler: blocked}
   student_network: {preset: small, canonical_frame: false, normal_features: true, sampler: blocked}
-  teacher: {steps: 3000, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 45}
-  distill: {steps: 2000, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 30}
-  finetune: {steps: 12000, batch_size: 8, learning_rate: 0.001, warmup_steps: 100, max_seconds: 200}
+  teacher: {steps: 6000, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 75}
+  distill: {steps: 4000, batch_size: 8, learning_rate: 0.001, warmup_steps: 50, max_seconds: 50}
+  finetune: {steps: 30000, batch_size: 8, learning_rate: 0.001, warmup_steps: 100, max_seconds: 300}
   loss:
     temperature: 0.1
     num_queries: 128
