@@ -355,12 +355,11 @@ def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000,
     The last printed line is :func:`worst_family_line`.
     """
     from smdjax.dense.checkpoint import load_model
-
-    model = load_model(None if checkpoint in (None, "default") else checkpoint)
     from smdjax.dense.matching import HIDDEN_RULES
 
     if hidden not in HIDDEN_RULES:
         raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
+    model = load_model(None if checkpoint in (None, "default") else checkpoint)
     if states_dir == "cache":
         from smdjax.dense import sim_states as sim_lib
 
