@@ -67,10 +67,18 @@ def test_held_out_truth_uses_template_coordinates_for_the_peanuts_bag_of_another
     demo, novel = get_task("peanuts").build({}, 0), get_task("peanuts").build({}, 10001)
     assert novel.scene.cloth.num_particles != demo.scene.cloth.num_particles
     q_demo, q = demo.scene.initial_positions(), novel.scene.initial_positions()
-    truth = K.skeleton_counterparts(demo, q_demo, novel)(q[: novel.scene.cloth.num_particles])
+    truth = K.skeleton_counterparts(demo, novel)(q[: novel.scene.cloth.num_particles])
     own = q[np.asarray(novel.deformable_skeleton)]
     assert np.median(np.linalg.norm(truth - own, axis=1)) > 0.015
+    # the episode scoring's truth for points on the demonstration's skeleton vertices is the same
+    from smdjax.scoring import surface_positions, template_counterparts
+
+    skeleton = np.asarray(demo.deformable_skeleton)
+    layers = np.asarray(demo.deformable_template)[skeleton, 2]
+    tris, barys = template_counterparts(demo, q_demo[: demo.scene.cloth.num_particles], novel, q_demo[skeleton], layers)
+    scored = surface_positions(q[: novel.scene.cloth.num_particles], novel.scene.cloth.faces, tris, barys)
+    np.testing.assert_allclose(truth, scored, atol=1e-6)
     same = get_task("peanuts").build({}, 10000)
     q_same = same.scene.initial_positions()
-    truth = K.skeleton_counterparts(demo, q_demo, same)(q_same[: same.scene.cloth.num_particles])
+    truth = K.skeleton_counterparts(demo, same)(q_same[: same.scene.cloth.num_particles])
     np.testing.assert_allclose(truth, q_same[np.asarray(same.deformable_skeleton)], atol=1e-6)

@@ -500,11 +500,10 @@ def observe_state(
     if m:
         # Nearest in template space to the family's skeleton coordinates (keeps the two layers
         # apart and the k-th point the same point on every object), then checked in metres.
-        coords = mesh.skeleton_coordinates()[:MAX_SKELETON]
+        coords, tris, barys = _skeleton_surface(mesh)
         s = coords.shape[0]
         dt = np.linalg.norm(coords[:, None, :] - out["template"][None, :m, :], axis=-1)
         nearest = np.argmin(dt, axis=1)
-        tris, barys = template_surface_points(mesh.template, faces, coords, coords[:, 2])
         dx = np.linalg.norm(surface_positions(vertices, faces, tris, barys) - out["true_points"][nearest], axis=-1)
         skel[:s] = nearest
         valid[:s] = (dx < SKELETON_VISIBLE_TOL) & (dt[np.arange(s), nearest] < SKELETON_TEMPLATE_TOL)
@@ -513,6 +512,23 @@ def observe_state(
     out["diag"] = np.float32(np.linalg.norm(np.ptp(vertices, axis=0)))
     out["viewpoints"] = np.asarray([c.position for c in cameras], np.float32)
     return out
+
+
+_SKELETON_SURFACE: dict[int, tuple] = {}
+
+
+def _skeleton_surface(mesh: ClothMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(coords (S, 3), triangle (S,), barycentric (S, 3))``: the family skeleton coordinates of
+    ``mesh`` and the surface points carrying them, looked up once per mesh (the lookup costs about
+    as much as observing a sample, and every sample of an object repeats it)."""
+    hit = _SKELETON_SURFACE.get(id(mesh))
+    if hit is None or hit[0] is not mesh:
+        if len(_SKELETON_SURFACE) > 512:
+            _SKELETON_SURFACE.clear()
+        coords = mesh.skeleton_coordinates()[:MAX_SKELETON]
+        tris, barys = template_surface_points(mesh.template, mesh.faces, coords, coords[:, 2])
+        hit = _SKELETON_SURFACE[id(mesh)] = (mesh, coords, tris, barys)
+    return hit[1], hit[2], hit[3]
 
 
 # --------------------------------------------------------------------------------------------

@@ -187,7 +187,7 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
             inst = get_task(task).build({}, int(seed))
             states = load_eval_states(task, int(seed), None if cfg.states_dir is None else Path(cfg.states_dir))
             n_cloth = inst.scene.cloth.num_particles
-            truth_at = skeleton_counterparts(demo, dq, inst)
+            truth_at = skeleton_counterparts(demo, inst)
             tool = observe_tool(inst, cameras, rng)
             rv = np.asarray(inst.scene.rigid.mesh_vertices, np.float64)[rigid_ids]
             rdiag = float(np.linalg.norm(np.ptp(np.asarray(inst.scene.rigid.mesh_vertices), axis=0)))
@@ -218,18 +218,16 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
     return out
 
 
-def skeleton_counterparts(demo, demo_q: np.ndarray, novel):
+def skeleton_counterparts(demo, novel):
     """The truth of the demonstration's skeleton keypoints on ``novel``: a function of the novel
     deformable's particle positions ``(P, 3)`` [m] returning ``(K, 3)`` [m], the surface points with
-    the family template coordinates of the demonstration's skeleton vertices (on their layers).
-    ``demo_q (P_demo, 3)`` [m]: the demonstration object at rest."""
-    from smdjax.scoring import surface_positions, template_counterparts
+    the family template coordinates of the demonstration's skeleton vertices (on their layers; what
+    :func:`smdjax.scoring.template_counterparts` gives for points on those vertices)."""
+    from smdjax.scoring import surface_positions, template_surface_points
 
-    skeleton = np.asarray(demo.deformable_skeleton)
-    layers = np.asarray(demo.deformable_template)[skeleton, 2]
-    n_demo = demo.scene.cloth.num_particles
-    tris, barys = template_counterparts(demo, demo_q[:n_demo], novel, demo_q[skeleton], layers)
+    coords = np.asarray(demo.deformable_template, np.float64)[np.asarray(demo.deformable_skeleton)]
     faces = np.asarray(novel.scene.cloth.faces)
+    tris, barys = template_surface_points(novel.deformable_template, faces, coords, coords[:, 2])
     return lambda q: surface_positions(q, faces, tris, barys)
 
 
@@ -361,9 +359,7 @@ def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000,
         raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
     model = load_model(None if checkpoint in (None, "default") else checkpoint)
     if states_dir == "cache":
-        from smdjax.dense import sim_states as sim_lib
-
-        states_dir = str(sim_lib.default_cache_dir())
+        states_dir = str(sim_states.default_cache_dir())
     cfg = KeypointEvalConfig(tuple(tasks), int(demo_seed), tuple(int(s) for s in seeds), states_dir, max_states, 0,
                              hidden)  # fmt: skip
     results = evaluate_keypoints(model, cfg, progress)
