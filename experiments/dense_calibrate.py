@@ -19,6 +19,12 @@ def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--seeds", nargs="+", type=int, default=[500, 501])
+    p.add_argument(
+        "--hidden",
+        default="surface",
+        help="placement of keypoints hidden in the demonstration "
+        "(transfer_keypoints(hidden=...)); the calibration holds for that placement",
+    )
     p.add_argument("--dry-run", action="store_true", help="fit and print, do not write model.json")
     a = p.parse_args()
     if any(s >= 1000 for s in a.seeds):
@@ -30,7 +36,11 @@ def main():
 
     model = load_model(a.checkpoint)
     model.calibration = None
-    cfg = K.KeypointEvalConfig(seeds=tuple(a.seeds), states_dir=str(sim_states.default_cache_dir()))
+    from smdjax.dense.matching import HIDDEN_RULES
+
+    if a.hidden not in HIDDEN_RULES:
+        raise SystemExit(f"--hidden must be one of {HIDDEN_RULES}, got {a.hidden!r}")
+    cfg = K.KeypointEvalConfig(seeds=tuple(a.seeds), states_dir=str(sim_states.default_cache_dir()), hidden=a.hidden)
     res = K.evaluate_keypoints(model, cfg)
     d = {k: np.concatenate([r["deformable"][k] for r in res.values()]) for k in ("score", "cycle", "spread", "hidden")}
     ok = np.concatenate([r["deformable"]["model"] <= 0.05 * r["deformable"]["diag"] for r in res.values()])
@@ -41,6 +51,7 @@ def main():
     record = {
         **cal.to_dict(),
         "fit_seeds": a.seeds,
+        "hidden_rule": a.hidden,
         "fit_keypoints": int(ok.size),
         "fit_share_correct": float(ok.mean()),
     }

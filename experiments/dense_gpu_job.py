@@ -26,7 +26,10 @@ import tarfile
 import time
 from pathlib import Path
 
-VARIANTS = ("normals", "xyz")
+VARIANTS = ("normals", "xyz", "offset")
+#: Weight of the layer-offset loss in the ``offset`` variant (an offset error of 2 cm costs about
+#: what L_CD does at the end of fine-tuning).
+OFFSET_WEIGHT = 1.0
 
 
 def _load_config(path: Path) -> dict:
@@ -36,7 +39,8 @@ def _load_config(path: Path) -> dict:
 
 
 def variant_config(cfg: dict, variant: str, smoke: bool) -> dict:
-    """The train config of ``variant`` (``xyz``: no normal features), shrunk with ``smoke``."""
+    """The train config of ``variant`` (``xyz``: no normal features; ``offset``: xyz with the layer-offset
+    head and loss, ``NetworkConfig.layer_offset``), shrunk with ``smoke``."""
     cfg = copy.deepcopy(cfg)
     train = cfg["train"]
     if variant not in VARIANTS:
@@ -49,8 +53,11 @@ def variant_config(cfg: dict, variant: str, smoke: bool) -> dict:
         for net in ("teacher_network", "student_network"):
             train[net] = {**train[net], "preset": "tiny"}
     for net in ("teacher_network", "student_network"):
-        if variant == "xyz":
+        if variant in ("xyz", "offset"):
             train[net] = {**train[net], "normal_features": False}
+    if variant == "offset":
+        train["student_network"] = {**train["student_network"], "layer_offset": True}
+        train["loss"] = {**train.get("loss", {}), "offset_weight": OFFSET_WEIGHT}
     return train
 
 

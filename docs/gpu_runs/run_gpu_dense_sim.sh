@@ -22,6 +22,7 @@ CONFIG=${CONFIG:-experiments/conf/dense/train_sim_gpu.yaml}
 SIM_SEEDS=${SIM_SEEDS:-3}
 CAL_SEEDS=${CAL_SEEDS:-500}
 VARIANTS=${VARIANTS:-xyz}
+HIDDEN=${HIDDEN:-surface}   # placement of the demonstration's hidden keypoints in calibration and evaluation
 . docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine; $OUT/machine.txt
 mkdir -p /tmp/dj/logs
 if [ ! -f /tmp/dj/started ]; then
@@ -36,9 +37,9 @@ python experiments/dense_gpu_job.py --config $CONFIG --out /tmp/dj/job --workdir
   > /tmp/dj/logs/job.log 2>&1
 echo "job rc=\$? at \$(( \$(date +%s) - t0 )) s" >> /tmp/dj/logs/times.txt
 for v in \$(echo $VARIANTS | tr , ' '); do
-  (python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS \
+  (python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS --hidden $HIDDEN \
      > /tmp/dj/logs/calibrate_\$v.log 2>&1
-   python experiments/eval_dense.py checkpoint=/tmp/dj/run/\$v/finetune/model output=/tmp/dj/job/heldout_\$v.json progress=false \
+   python experiments/eval_dense.py checkpoint=/tmp/dj/run/\$v/finetune/model output=/tmp/dj/job/heldout_\$v.json progress=false hidden=$HIDDEN \
      > /tmp/dj/logs/heldout_\$v.log 2>&1
    tar cf /tmp/dj/job/\$v-finetune.tar -C /tmp/dj/run/\$v finetune/model) &
 done; wait

@@ -52,7 +52,7 @@ from smdjax.scenes import shirt as shirt_lib
 from smdjax.scenes.cloth import ClothMesh, make_pocket
 from smdjax.scoring import surface_positions, template_surface_points
 
-GENERATOR_VERSION = "smdjax.dense.data/4"
+GENERATOR_VERSION = "smdjax.dense.data/5"
 SPLITS = ("flat", "mild", "train", "test_seen", "test_novel")
 FAMILIES = ("bag", "shirt", "backpack")
 # Families whose objects are a task's own deformable (``task.build(config, seed)``), with its rigid
@@ -472,7 +472,8 @@ def observe_state(
     own points are kept).
 
     Returns a dict of one sample: ``points (N, 3) [m]``, ``mask (N,)``, ``template (N, 3)``,
-    ``true_points (N, 3) [m]`` (noise-free), ``skeleton_index (MAX_SKELETON,)``,
+    ``true_points (N, 3) [m]`` (noise-free), ``layer_offset (N, 3) [m]`` (from each point to the
+    other layer's surface at its ``(u, v)``: :func:`other_layer_offsets`), ``skeleton_index (MAX_SKELETON,)``,
     ``skeleton_valid (MAX_SKELETON,)``, ``diag () [m]`` (bounding-box diagonal of the deformed mesh).
     """
     scene = [obs_lib.SceneMesh(vertices, mesh.faces, obs_lib.DEFORMABLE_ID, mesh.family), *occluders]
@@ -489,12 +490,15 @@ def observe_state(
         "mask": np.zeros((n,), bool),
         "template": np.zeros((n, 3), np.float32),
         "true_points": np.zeros((n, 3), np.float32),
+        "layer_offset": np.zeros((n, 3), np.float32),
     }
     m = idx.size
     out["points"][:m] = ob.points[idx]
     out["mask"][:m] = True
     out["template"][:m] = obs_lib.interpolate_vertex_attribute(faces, tri, bary, mesh.template)
     out["true_points"][:m] = obs_lib.interpolate_vertex_attribute(faces, tri, bary, vertices)
+    offsets = other_layer_offsets(mesh, vertices)
+    out["layer_offset"][:m] = obs_lib.interpolate_vertex_attribute(faces, tri, bary, offsets)
     skel = np.zeros(MAX_SKELETON, np.int32)
     valid = np.zeros(MAX_SKELETON, bool)
     if m:
@@ -515,6 +519,32 @@ def observe_state(
 
 
 _SKELETON_SURFACE: dict[int, tuple] = {}
+_OTHER_LAYER: dict[int, tuple] = {}
+
+
+def other_layer_points(mesh: ClothMesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(triangle (V,), barycentric (V, 3))``: for each vertex, the surface point of the other layer
+    at its template ``(u, v)`` (template ``w`` -> ``1 - w``; the two layers need not share vertices).
+    Looked up once per mesh."""
+    hit = _OTHER_LAYER.get(id(mesh))
+    if hit is None or hit[0] is not mesh:
+        if len(_OTHER_LAYER) > 512:
+            _OTHER_LAYER.clear()
+        t = np.asarray(mesh.template, np.float64)
+        wanted = np.concatenate([t[:, :2], 1.0 - t[:, 2:3]], axis=1)
+        tris, barys = template_surface_points(mesh.template, mesh.faces, wanted, wanted[:, 2])
+        hit = _OTHER_LAYER[id(mesh)] = (mesh, tris, barys)
+    return hit[1], hit[2]
+
+
+def other_layer_offsets(mesh: ClothMesh, vertices: np.ndarray) -> np.ndarray:
+    """``(V, 3)`` [m]: from each vertex at ``vertices (V, 3)`` [m] to its other-layer surface
+    point (:func:`other_layer_points`): where the layer a camera does not see lies under the one it sees,
+    the label of the dense model's layer-offset head (:class:`~smdjax.dense.network.NetworkConfig`
+    ``layer_offset``)."""
+    v = np.asarray(vertices, np.float64)
+    tris, barys = other_layer_points(mesh)
+    return (surface_positions(v, mesh.faces, tris, barys) - v).astype(np.float32)
 
 
 def _skeleton_surface(mesh: ClothMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -200,9 +200,11 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
                 cloud = observe_scene(inst, q, pose, cameras, rng)
                 truth = truth_at(q[:n_cloth])
                 diag = float(np.linalg.norm(np.ptp(q[:n_cloth], axis=0)))
-                emb = embed_batch(model, [src_cloud, cloud], camera_centres=centres)
+                offsets = cfg.hidden == "offset"
+                emb = embed_batch(model, [src_cloud, cloud], camera_centres=centres, with_offsets=offsets)
+                emb, off = emb if offsets else (emb, None)
                 res = transfer_keypoints(model, src_cloud, src_kp, cloud, warn=False, camera_centres=centres,
-                                         embeddings=emb, hidden=cfg.hidden)  # fmt: skip
+                                         embeddings=emb, hidden=cfg.hidden, offsets=off)  # fmt: skip
                 ones = np.ones(src_cloud.shape[0])
                 base, _ = displacement_positions(src_cloud, src_kp, xyz_matches(src_cloud, cloud), ones, cloud,
                                                  SUPPORT_FRACTION * _diag(src_cloud))  # fmt: skip

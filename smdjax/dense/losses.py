@@ -11,6 +11,8 @@ jit-able, and average over the valid entries only (0 when nothing is valid).
   canonical distance above ``beta`` from the true match), each weighted by that distance
   ``d_i``: ``-log( exp(s+/tau) / (exp(s+/tau) + sum_i d_i exp(s_i/tau)) )``; the positive is kept in
   the denominator as in :func:`info_nce` so a query without hard negatives costs 0.
+* :func:`layer_offset_loss` (added to the paper's recipe): the mean distance between the predicted
+  and true offsets from each observed point to the other layer, in units of ``scale`` [m].
 """
 
 from __future__ import annotations
@@ -101,3 +103,14 @@ def c2f_loss(
     weighted = jnp.where(picked, s_hard + jnp.log(jnp.maximum(d_hard, 1e-12)), -jnp.inf)
     denom = jax.nn.logsumexp(jnp.concatenate([pos[:, None], weighted], axis=1), axis=1)
     return _masked_mean(denom - pos, valid)
+
+
+def layer_offset_loss(predicted: jax.Array, true: jax.Array, mask: jax.Array, scale: float) -> jax.Array:
+    """``mean_{valid n} || predicted[n] - true[n] || / scale``.
+
+    Args:
+      predicted, true: ``(..., N, 3)`` [m] offsets from each point to the other layer's surface;
+      mask: ``(..., N)`` bool; scale: [m], the error that costs 1 (about the largest layer gap).
+    """
+    err = jnp.sqrt(jnp.sum((predicted - true) ** 2, axis=-1) + 1e-12) / scale
+    return _masked_mean(err, mask)

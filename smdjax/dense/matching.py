@@ -68,6 +68,16 @@ def _embed_padded(model: PointNet2, points: jax.Array, mask: jax.Array, viewpoin
     return model(points, mask, viewpoints)
 
 
+@nnx.jit
+def _embed_offsets_padded(model: PointNet2, points: jax.Array, mask: jax.Array, viewpoints):
+    return model(points, mask, viewpoints, offsets=True)
+
+
+@jax.jit
+def _interpolate_offsets(query, points, offsets):
+    return ops.three_nn_interpolate(query, points, offsets)
+
+
 @jax.jit
 def _interpolate_embeddings(query, points, embeddings):
     e = ops.three_nn_interpolate(query, points, embeddings)
@@ -100,13 +110,19 @@ def _viewpoints(camera_centres, count: int):
     return jnp.asarray(np.broadcast_to(c, (count, *c.shape)))
 
 
-def embed_batch(model: PointNet2, clouds, masks=None, max_points=DEFAULT_MAX_POINTS, camera_centres=None):
+def embed_batch(
+    model: PointNet2, clouds, masks=None, max_points=DEFAULT_MAX_POINTS, camera_centres=None, with_offsets=False
+):
     """Embeddings of several clouds in one network call: a list of ``(N_i, D)`` arrays.
 
     Args:
       clouds: sequence of ``(N_i, 3)`` [m] clouds; masks: optional sequence of ``(N_i,)`` bool.
       max_points: as in :func:`embed`. camera_centres: optional ``(C, 3)`` [m], shared by all.
+      with_offsets: also return the layer offsets (a model with ``NetworkConfig.layer_offset``):
+        ``(embeddings, offsets)``, two lists, offsets ``(N_i, 3)`` [m] (zero for masked rows).
     """
+    if with_offsets and not model.config.layer_offset:
+        raise ValueError("embed_batch(with_offsets=True) needs a model with NetworkConfig.layer_offset")
     clouds = list(clouds)
     masks = [None] * len(clouds) if masks is None else list(masks)
     if len(masks) != len(clouds):
@@ -125,22 +141,30 @@ def embed_batch(model: PointNet2, clouds, masks=None, max_points=DEFAULT_MAX_POI
     for b, ((points, _), (_, sub)) in enumerate(zip(checked, subsets)):
         padded[b, : sub.size] = points[sub]
         pmask[b, : sub.size] = True
-    emb = np.asarray(
-        _embed_padded(model, jnp.asarray(padded), jnp.asarray(pmask), _viewpoints(camera_centres, len(clouds)))
-    )
-    out = []
+    args = (model, jnp.asarray(padded), jnp.asarray(pmask), _viewpoints(camera_centres, len(clouds)))
+    if with_offsets:
+        emb, off = (np.asarray(x) for x in _embed_offsets_padded(*args))
+    else:
+        emb, off = np.asarray(_embed_padded(*args)), None
+    out, offsets = [], []
     for b, ((points, _), (idx, sub)) in enumerate(zip(checked, subsets)):
-        e = np.zeros((points.shape[0], model.config.embed_dim), np.float32)
-        if sub.size == idx.size:
-            e[idx] = emb[b, : sub.size]
-        elif idx.size:
-            e[idx] = np.asarray(
-                _interpolate_embeddings(
-                    jnp.asarray(points[idx]), jnp.asarray(points[sub]), jnp.asarray(emb[b, : sub.size])
-                )
-            )
-        out.append(e)
-    return out
+        out.append(_unpad(emb[b], points, idx, sub, _interpolate_embeddings))
+        if off is not None:
+            offsets.append(_unpad(off[b], points, idx, sub, _interpolate_offsets))
+    return (out, offsets) if with_offsets else out
+
+
+def _unpad(values, points, idx, sub, interpolate):
+    """``(N, C)`` per-point values of one cloud from its padded network output ``values (S, C)`` on
+    the subset ``sub`` of its valid rows ``idx`` (the rest interpolated from the subset)."""
+    e = np.zeros((points.shape[0], values.shape[-1]), np.float32)
+    if sub.size == idx.size:
+        e[idx] = values[: sub.size]
+    elif idx.size:
+        e[idx] = np.asarray(
+            interpolate(jnp.asarray(points[idx]), jnp.asarray(points[sub]), jnp.asarray(values[: sub.size]))
+        )
+    return e
 
 
 def embed(model: PointNet2, points, mask=None, max_points: int | None = DEFAULT_MAX_POINTS, camera_centres=None):
@@ -337,7 +361,7 @@ HIDDEN_TOL = 0.015
 #: development seeds 500-501, docs/dense.md "Results").
 LOWEST_RADIUS = 0.03
 LOWEST_DROP = 0.01
-HIDDEN_RULES = ("surface", "lowest")
+HIDDEN_RULES = ("surface", "lowest", "offset")
 
 
 def drop_hidden_to_lowest_surface(positions, hidden, target_points, radius=LOWEST_RADIUS, drop=LOWEST_DROP):
@@ -365,6 +389,49 @@ def drop_hidden_to_lowest_surface(positions, hidden, target_points, radius=LOWES
     return out
 
 
+def under_seen_layer(source_points, keypoints, source_offsets) -> np.ndarray:
+    """``(K,)`` bool: the keypoint is nearer to the other layer of the seen surface (points + their
+    predicted layer offsets ``(N, 3)`` [m]) than to the seen surface itself: it lies on the layer under
+    it, not on a seen layer behind an occluder (a tool lying on the bag)."""
+    kps = np.asarray(keypoints, np.float32).reshape(-1, 3)
+    d_seen = np.linalg.norm(kps[:, None] - source_points[None], axis=-1).min(axis=1)
+    d_other = np.linalg.norm(kps[:, None] - (source_points + source_offsets)[None], axis=-1).min(axis=1)
+    return d_other < d_seen
+
+
+def place_hidden_by_layer_offset(source_points, keypoints, match_idx, match_weight, target_points, offsets, support):
+    """Keypoints hidden in the source placed on the target's other layer, by the layer-offset head.
+
+    A keypoint the source cameras do not see lies on the layer under the seen surface (a bag's
+    bottom layer). Its anchor is the seen source point whose predicted other-layer point (point +
+    offset) is nearest to it; the anchor is placed on the target like any keypoint
+    (:func:`displacement_positions`), and the target's predicted offset there (interpolated from its
+    3 nearest target points) carries it to the other layer, which the target cameras may not see
+    either.
+
+    Args:
+      source_points: ``(N, 3)`` [m]; keypoints: ``(K, 3)`` [m] (the hidden ones);
+      match_idx, match_weight: ``(N,)`` as in :func:`displacement_positions`; target_points:
+      ``(M, 3)`` [m]; offsets: ``(source (N, 3), target (M, 3))`` [m] predicted layer offsets
+      (``embed_batch(..., with_offsets=True)``); support: [m] as in :func:`displacement_positions`.
+
+    Returns:
+      ``(positions (K, 3) [m], change (K,) [m])``: change is how far the predicted offset at the
+      placed anchor differs from the one at the source anchor (how much the layers moved apart).
+    """
+    kps = np.asarray(keypoints, np.float32).reshape(-1, 3)
+    if kps.shape[0] == 0:
+        return np.zeros((0, 3), np.float32), np.zeros((0,), np.float32)
+    src_off, tgt_off = (np.asarray(o, np.float32) for o in offsets)
+    other = source_points + src_off
+    anchor = np.argmin(np.linalg.norm(kps[:, None] - other[None], axis=-1), axis=1)
+    placed, _ = displacement_positions(
+        source_points, source_points[anchor], match_idx, match_weight, target_points, support
+    )
+    off = np.asarray(_interpolate_offsets(jnp.asarray(placed), jnp.asarray(target_points), jnp.asarray(tgt_off)))
+    return (placed + off).astype(np.float32), np.linalg.norm(off - src_off[anchor], axis=-1)
+
+
 def transfer_keypoints(
     model: PointNet2,
     source_points,
@@ -378,6 +445,7 @@ def transfer_keypoints(
     support: float = SUPPORT_FRACTION,
     embeddings=None,
     hidden: str = "surface",
+    offsets=None,
 ) -> KeypointMatch:
     """Transfer keypoints given as positions on a source cloud to a (novel) target object.
 
@@ -391,7 +459,9 @@ def transfer_keypoints(
         ``"match"`` (the best match of the keypoint's interpolated embedding).
       embeddings: optional precomputed ``(source (N, D), target (M, D))`` embeddings.
       hidden: keypoints hidden in the source: ``"surface"`` (default: as placed, with the surface
-        above them) or ``"lowest"`` (:func:`drop_hidden_to_lowest_surface` after the placement).
+        above them), ``"lowest"`` (:func:`drop_hidden_to_lowest_surface` after the placement) or
+        ``"offset"`` (:func:`place_hidden_by_layer_offset`; a model with ``layer_offset``).
+      offsets: optional precomputed ``(source (N, 3), target (M, 3))`` [m] layer offsets (``"offset"``).
 
     Returns:
       :class:`KeypointMatch` on the target.
@@ -400,6 +470,8 @@ def transfer_keypoints(
         raise ValueError(f"placement must be 'displacement' or 'match', got {placement!r}")
     if hidden not in HIDDEN_RULES:
         raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
+    if hidden == "offset" and not model.config.layer_offset:
+        raise ValueError("hidden='offset' needs a model with a layer-offset head (NetworkConfig.layer_offset)")
     source_points = np.asarray(source_points, np.float32)
     target_points = np.asarray(target_points, np.float32)
     kps = np.asarray(source_keypoints, np.float32).reshape(-1, 3)
@@ -413,15 +485,25 @@ def transfer_keypoints(
     cycle = np.linalg.norm(source_points[back] - kps, axis=-1).astype(np.float32)
     diag = _diagonal(source_points)
     hidden_rule, hidden = hidden, _hidden(source_points, kps, HIDDEN_TOL)
+    if placement == "displacement" or hidden_rule == "offset":
+        all_idx, all_score = match(src_emb, target_points, tgt_emb)
     if placement == "match":
         positions, spread = target_points[idx], np.zeros(kps.shape[0], np.float32)
     else:
-        all_idx, all_score = match(src_emb, target_points, tgt_emb)
         positions, spread = displacement_positions(
             source_points, kps, all_idx, np.clip(all_score, 0.0, 1.0), target_points, support * diag
         )
     if hidden_rule == "lowest":
         positions = drop_hidden_to_lowest_surface(positions, hidden, target_points)
+    if hidden_rule == "offset" and hidden.any():
+        if offsets is None:
+            _, offsets = embed_batch(model, [source_points, target_points], camera_centres=camera_centres,
+                                     with_offsets=True)  # fmt: skip
+        under = np.flatnonzero(hidden & under_seen_layer(source_points, kps, offsets[0]))
+        positions = np.array(positions, np.float32, copy=True)
+        positions[under], _ = place_hidden_by_layer_offset(
+            source_points, kps[under], all_idx, np.clip(all_score, 0.0, 1.0), target_points, offsets, support * diag
+        )
     return _finish(model, positions, idx, score, cycle, spread, hidden, diag, threshold, cycle_tol, warn, "transfer")
 
 

@@ -54,6 +54,10 @@ class NetworkConfig:
       sampler: centre sampling, ``"fps"`` (exact sequential FPS) or ``"blocked"`` (FPS inside
         ``sampler_blocks`` Z-order blocks in parallel, :func:`smdjax.dense.ops.sample_centers`).
       sampler_blocks: blocks of the ``"blocked"`` sampler at the largest levels.
+      layer_offset: a second head predicts, for every point, the offset [m] to the other layer of
+        a two-layer cloth at the same template ``(u, v)`` (``PointNet2.__call__(..., offsets=True)``):
+        where a bag's unseen layer lies relative to the seen one (trained by
+        :func:`smdjax.dense.losses.layer_offset_loss`; used by ``transfer_keypoints(hidden="offset")``).
     """
 
     sa_points: tuple[int, ...] = (1024, 256, 64, 16)
@@ -69,6 +73,7 @@ class NetworkConfig:
     normal_features: bool = False
     sampler: str = "fps"
     sampler_blocks: int = 8
+    layer_offset: bool = False
 
     def __post_init__(self):
         if self.sampler not in ("fps", "blocked"):
@@ -78,6 +83,8 @@ class NetworkConfig:
             raise ValueError("sa_points, sa_radii, sa_neighbors, sa_mlps and fp_mlps need one entry per level")
         if any(a < b for a, b in zip(self.sa_points, self.sa_points[1:])):
             raise ValueError(f"sa_points must not increase, got {self.sa_points}")
+        if self.layer_offset and self.canonical_frame:
+            raise ValueError("layer_offset needs canonical_frame=False (offsets are predicted in the input frame)")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -249,13 +256,20 @@ class PointNet2(nnx.Module):
         self.fp = nnx.List(fp)
         self.head = SharedMLP(coarse, (config.head_width,), rngs=rngs)
         self.out = nnx.Linear(config.head_width, config.embed_dim, rngs=rngs)
+        self.offset_out = nnx.Linear(config.head_width, 3, rngs=rngs) if config.layer_offset else None
 
-    def __call__(self, points: jax.Array, mask: jax.Array | None = None, viewpoints: jax.Array | None = None):
+    def __call__(
+        self, points: jax.Array, mask: jax.Array | None = None, viewpoints: jax.Array | None = None, offsets=False
+    ):
         """Embeddings ``(B, N, D)`` of ``points (B, N, 3)`` [m] with ``mask (B, N)``.
 
         ``viewpoints``: optional ``(B, C, 3)`` [m] camera centres in the clouds' frame (used only
         by ``normal_features``: normals are oriented towards them; ``None``: towards +z).
+        ``offsets`` (static; needs ``config.layer_offset``): also return the layer offsets
+        ``(B, N, 3)`` [m], as ``(embeddings, offsets)``.
         """
+        if offsets and self.offset_out is None:
+            raise ValueError("offsets=True needs a model built with NetworkConfig(layer_offset=True)")
         if mask is None:
             mask = jnp.ones(points.shape[:2], bool)
         mask = jnp.asarray(mask, bool)
@@ -276,9 +290,13 @@ class PointNet2(nnx.Module):
             fine_xyz, fine_feat, fine_mask = levels[len(levels) - 2 - i]
             coarse_feat = layer(fine_xyz, fine_feat, fine_mask, coarse_xyz, coarse_feat, coarse_mask)
             coarse_xyz, coarse_mask = fine_xyz, fine_mask
-        h = self.out(self.head(coarse_feat))
+        feat = self.head(coarse_feat)
+        h = self.out(feat)
         h = h / jnp.sqrt(jnp.sum(h * h, axis=-1, keepdims=True) + 1e-12)
-        return h * mask[..., None]
+        if not offsets:
+            return h * mask[..., None]
+        # Predicted in the normalised frame (unit ball); metres by the cloud's scale.
+        return h * mask[..., None], self.offset_out(feat) * scale[:, None, None] * mask[..., None]
 
 
 def make_network(config: NetworkConfig = NetworkConfig(), seed: int = 0) -> PointNet2:

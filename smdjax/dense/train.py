@@ -81,6 +81,10 @@ class LossConfig:
         in the planar stages, uniform SO(3) in fine-tuning) or ``"yaw"`` (about z by at most
         ``rotation_yaw_deg``, for the task distribution where z is up and the yaw is small).
       rotation_yaw_deg: see ``rotation``.
+      offset_weight: weight of the layer-offset loss (:func:`smdjax.dense.losses.layer_offset_loss`)
+        in the 3D stage (fine-tuning); needs a student with ``layer_offset`` and data with the
+        ``layer_offset`` labels. 0: off (the paper's recipe).
+      offset_scale: [m], the layer-offset error that costs 1.
     """
 
     temperature: float = 0.1
@@ -97,6 +101,8 @@ class LossConfig:
     layer_aware: bool = False
     rotation: str = "default"
     rotation_yaw_deg: float = 180.0
+    offset_weight: float = 0.0
+    offset_scale: float = 0.02
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,6 +125,8 @@ class TrainConfig:
 # Host-side sampling of triplets
 # --------------------------------------------------------------------------------------------
 BATCH_KEYS = ("points", "mask", "template", "skeleton_index", "skeleton_valid")
+#: Taken into a batch when the split has them (data sets of older generator versions may not).
+OPTIONAL_BATCH_KEYS = ("viewpoints", "layer_offset")
 
 
 class TripletSampler:
@@ -152,9 +160,9 @@ class TripletSampler:
         return out
 
     def batch(self, batch_size: int) -> dict:
-        """``{key: (3, B, ...)}`` arrays for :data:`BATCH_KEYS` (and ``viewpoints`` when the split has them)."""
+        """``{key: (3, B, ...)}`` arrays for :data:`BATCH_KEYS` (and :data:`OPTIONAL_BATCH_KEYS` the split has)."""
         idx = self.indices(batch_size)
-        return {k: self.split[k][idx] for k in (*BATCH_KEYS, "viewpoints") if k in self.split}
+        return {k: self.split[k][idx] for k in (*BATCH_KEYS, *OPTIONAL_BATCH_KEYS) if k in self.split}
 
 
 # --------------------------------------------------------------------------------------------
@@ -249,7 +257,8 @@ def skeleton_loss(ea, ec, sa, sva, sc, svc, mc, tc, key, cfg: LossConfig):
 
 
 def triplet_loss(model: PointNet2, batch: dict, key: jax.Array, cfg: LossConfig, planar: bool, with_c2f: bool):
-    """Mean ``L_CD + w_CO L_CO (+ w_C2F L_C2F)`` of a triplet batch ``{key: (3, B, ...)}``."""
+    """Mean ``L_CD + w_CO L_CO (+ w_C2F L_C2F) (+ w_off L_offset)`` of a triplet batch ``{key: (3, B, ...)}``
+    (``L_offset``: :func:`smdjax.dense.losses.layer_offset_loss`, 3D stage with ``offset_weight`` > 0)."""
     three, b, n = batch["mask"].shape
     k_rot, k_pair = jax.random.split(key)
     pts = batch["points"].reshape(three * b, n, 3)
@@ -260,7 +269,16 @@ def triplet_loss(model: PointNet2, batch: dict, key: jax.Array, cfg: LossConfig,
         pts = rotate_clouds(pts, mask, rot)
     else:
         pts, views = rotate_clouds(pts, mask, rot, views.reshape(three * b, -1, 3))
-    emb = model(pts, mask, views).reshape(three, b, n, -1)
+    with_offset = cfg.offset_weight > 0 and not planar
+    if with_offset:
+        if "layer_offset" not in batch:
+            raise ValueError("offset_weight > 0 needs data with layer_offset labels (generator version 5 or later)")
+        emb, off = model(pts, mask, views, offsets=True)
+        true_off = jnp.einsum("bij,bnj->bni", rot, batch["layer_offset"].reshape(three * b, n, 3))
+        l_off = losses.layer_offset_loss(off, true_off, mask, cfg.offset_scale)
+    else:
+        emb, l_off = model(pts, mask, views), jnp.zeros(())
+    emb = emb.reshape(three, b, n, -1)
     keys = jax.random.split(k_pair, 2 * b).reshape(2, b)
     t, m = batch["template"], batch["mask"]
     l_cd, l_c2f = jax.vmap(lambda ea, eb, ta, ma, tb, mb, k: pair_losses(ea, eb, ta, ma, tb, mb, k, cfg, with_c2f))(
@@ -277,9 +295,9 @@ def triplet_loss(model: PointNet2, batch: dict, key: jax.Array, cfg: LossConfig,
         )
     else:
         raise ValueError(f"unknown co_mode {cfg.co_mode!r}")
-    parts = {"cd": jnp.mean(l_cd), "co": jnp.mean(l_co), "c2f": jnp.mean(l_c2f)}
+    parts = {"cd": jnp.mean(l_cd), "co": jnp.mean(l_co), "c2f": jnp.mean(l_c2f), "offset": l_off}
     total = parts["cd"] + cfg.co_weight * parts["co"] + (cfg.c2f_weight * parts["c2f"] if with_c2f else 0.0)
-    return total, parts
+    return total + (cfg.offset_weight * l_off if with_offset else 0.0), parts
 
 
 def distill_batch_loss(

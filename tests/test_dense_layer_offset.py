@@ -1,0 +1,123 @@
+"""The layer-offset head: labels, network output, loss, and the placement of hidden keypoints."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from smdjax.scenes.cloth import make_pocket
+
+from smdjax.dense import data, losses
+from smdjax.dense import matching as M
+from smdjax.dense import train as tr
+from smdjax.dense.network import TINY_CONFIG, NetworkConfig, make_network
+
+OFFSET_NET = dataclasses.replace(TINY_CONFIG, layer_offset=True, canonical_frame=False)
+
+
+def test_labels_point_to_the_other_layer_at_the_same_template_uv():
+    gap = 0.03
+    mesh = make_pocket(0.30, 0.25, 7, 6, layer_gap=gap)
+    off = data.other_layer_offsets(mesh, mesh.vertices)
+    top = mesh.template[:, 2] > 0.75
+    bottom = mesh.template[:, 2] < 0.25
+    np.testing.assert_allclose(np.median(off[top, 2]), -gap, atol=1e-6)
+    np.testing.assert_allclose(np.median(off[bottom, 2]), gap, atol=1e-6)
+    lifted = mesh.vertices + np.where(top[:, None], [0.0, 0.0, 0.10], 0.0)  # top layer raised 10 cm
+    np.testing.assert_allclose(np.median(data.other_layer_offsets(mesh, lifted)[top, 2]), -gap - 0.10, atol=1e-6)
+    cfg = data.DataConfig(num_points=512, image_width=48, image_height=48)
+    s = data.observe_state(mesh, mesh.vertices, np.random.default_rng(0), cfg, top_down=True)
+    seen = s["mask"]
+    assert s["layer_offset"].shape == (512, 3)
+    assert np.median(s["layer_offset"][seen, 2]) == pytest.approx(-gap, abs=1e-4)  # seen from above: top layer
+    assert np.all(s["layer_offset"][~seen] == 0)
+
+
+def test_network_returns_offsets_in_metres_only_with_the_head():
+    points = jnp.asarray(np.random.default_rng(0).normal(size=(2, 64, 3)) * 0.1, jnp.float32)
+    mask = jnp.ones((2, 64), bool).at[1, 40:].set(False)
+    emb, off = make_network(OFFSET_NET)(points, mask, offsets=True)
+    assert emb.shape == (2, 64, OFFSET_NET.embed_dim) and off.shape == (2, 64, 3)
+    assert float(jnp.abs(off[1, 40:]).max()) == 0.0
+    plain = make_network(dataclasses.replace(TINY_CONFIG, canonical_frame=False))
+    with pytest.raises(ValueError, match="layer_offset"):
+        plain(points, mask, offsets=True)
+    with pytest.raises(ValueError, match="canonical_frame"):
+        NetworkConfig(layer_offset=True, canonical_frame=True)
+
+
+def test_layer_offset_loss_hand_value():
+    pred = jnp.zeros((1, 3, 3))
+    true = jnp.asarray([[[0.0, 0.0, 0.02], [0.0, 0.04, 0.0], [9.0, 9.0, 9.0]]])
+    mask = jnp.asarray([[True, True, False]])
+    assert float(losses.layer_offset_loss(pred, true, mask, 0.02)) == pytest.approx(1.5, rel=1e-5)
+
+
+def _two_layers(gap):
+    """A seen top layer (a 9 x 9 grid at z = gap) and the keypoints of the bottom layer under it."""
+    g = np.stack(np.meshgrid(np.linspace(0, 0.4, 9), np.linspace(0, 0.4, 9)), -1).reshape(-1, 2)
+    top = np.concatenate([g, np.full((g.shape[0], 1), gap)], 1).astype(np.float32)
+    return top, top[[10, 40, 70]] - np.float32([0, 0, gap])
+
+
+def test_hidden_keypoints_follow_the_predicted_other_layer():
+    top, kps = _two_layers(0.02)
+    src_off = np.tile(np.float32([0, 0, -0.02]), (top.shape[0], 1))
+    target = top + np.float32([0.1, 0.0, 0.3])  # the seen layer lifted 30 cm ...
+    tgt_off = np.tile(np.float32([0, 0, -0.25]), (top.shape[0], 1))  # ... the other one 5 cm above the table
+    identity = np.arange(top.shape[0])
+    assert M.under_seen_layer(top, kps, src_off).all()
+    assert not M.under_seen_layer(top, kps + np.float32([0, 0, 0.06]), src_off).any()  # above: a seen layer
+    placed, change = M.place_hidden_by_layer_offset(
+        top, kps, identity, np.ones(top.shape[0]), target, (src_off, tgt_off), 0.05
+    )
+    np.testing.assert_allclose(placed, kps + np.float32([0.1, 0.0, 0.3 + 0.02 - 0.25]), atol=1e-5)
+    np.testing.assert_allclose(change, 0.23, atol=1e-5)
+
+
+def test_hidden_offset_rule_needs_the_head_and_runs_with_it():
+    top, kps = _two_layers(0.02)
+    plain = make_network(dataclasses.replace(TINY_CONFIG, canonical_frame=False))
+    with pytest.raises(ValueError, match="layer-offset head"):
+        M.transfer_keypoints(plain, top, kps, top, warn=False, hidden="offset")
+    with pytest.raises(ValueError, match="hidden must be one of"):
+        M.transfer_keypoints(plain, top, kps, top, warn=False, hidden="below")
+    res = M.transfer_keypoints(make_network(OFFSET_NET), top, kps, top, warn=False, hidden="offset")
+    assert res.positions.shape == (3, 3) and np.all(np.isfinite(res.positions))
+
+
+def test_offset_loss_enters_the_3d_stage_and_needs_labels():
+    rng = np.random.default_rng(0)
+    n = 48
+    batch = {
+        "points": rng.normal(size=(3, 2, n, 3)).astype(np.float32) * 0.1,
+        "mask": np.ones((3, 2, n), bool),
+        "template": rng.uniform(size=(3, 2, n, 3)).astype(np.float32),
+        "skeleton_index": np.zeros((3, 2, data.MAX_SKELETON), np.int32),
+        "skeleton_valid": np.zeros((3, 2, data.MAX_SKELETON), bool),
+        "layer_offset": np.tile(np.float32([0, 0, -0.02]), (3, 2, n, 1)),
+    }
+    cfg = tr.LossConfig(num_queries=8, num_negatives=8, c2f_num_hard=4, offset_weight=1.0)
+    model = make_network(OFFSET_NET)
+    import jax
+
+    total, parts = tr.triplet_loss(model, batch, jax.random.key(0), cfg, planar=False, with_c2f=True)
+    assert float(parts["offset"]) > 0 and np.isfinite(float(total))
+    off_cfg = dataclasses.replace(cfg, offset_weight=0.0)
+    total0, _ = tr.triplet_loss(model, batch, jax.random.key(0), off_cfg, planar=False, with_c2f=True)
+    assert float(total) == pytest.approx(float(total0) + float(parts["offset"]), rel=1e-5)
+    del batch["layer_offset"]
+    with pytest.raises(ValueError, match="layer_offset labels"):
+        tr.triplet_loss(model, batch, jax.random.key(0), cfg, planar=False, with_c2f=True)
+
+
+def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule():
+    from smdjax.dense import checkpoint
+
+    path = checkpoint.DEFAULT_CHECKPOINT.parent / "sim_gpu_offset"
+    model = checkpoint.load_model(path)
+    assert model.config.layer_offset
+    assert checkpoint.read_metadata(path)["metadata"]["calibration"]["hidden_rule"] == "offset"
+    cloud = np.random.default_rng(0).uniform(-0.2, 0.2, size=(300, 3)).astype(np.float32)
+    (emb,), (off,) = M.embed_batch(model, [cloud], with_offsets=True)
+    assert emb.shape == (300, model.config.embed_dim) and off.shape == (300, 3) and np.all(np.isfinite(off))
