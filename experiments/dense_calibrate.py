@@ -16,12 +16,15 @@ import numpy as np
 
 
 def main():
+    from smdjax.dense.matching import HIDDEN_RULES
+
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--seeds", nargs="+", type=int, default=[500, 501])
     p.add_argument(
         "--hidden",
         default="surface",
+        choices=HIDDEN_RULES,
         help="placement of keypoints hidden in the demonstration "
         "(transfer_keypoints(hidden=...)); the calibration holds for that placement",
     )
@@ -36,10 +39,6 @@ def main():
 
     model = load_model(a.checkpoint)
     model.calibration = None
-    from smdjax.dense.matching import HIDDEN_RULES
-
-    if a.hidden not in HIDDEN_RULES:
-        raise SystemExit(f"--hidden must be one of {HIDDEN_RULES}, got {a.hidden!r}")
     cfg = K.KeypointEvalConfig(seeds=tuple(a.seeds), states_dir=str(sim_states.default_cache_dir()), hidden=a.hidden)
     res = K.evaluate_keypoints(model, cfg)
     d = {k: np.concatenate([r["deformable"][k] for r in res.values()]) for k in ("score", "cycle", "spread", "hidden")}

@@ -68,11 +68,8 @@ def test_hidden_keypoints_follow_the_predicted_other_layer():
     identity = np.arange(top.shape[0])
     assert M.under_seen_layer(top, kps, src_off).all()
     assert not M.under_seen_layer(top, kps + np.float32([0, 0, 0.06]), src_off).any()  # above: a seen layer
-    placed, change = M.place_hidden_by_layer_offset(
-        top, kps, identity, np.ones(top.shape[0]), target, (src_off, tgt_off), 0.05
-    )
+    placed = M.place_hidden_by_layer_offset(top, kps, identity, np.ones(top.shape[0]), target, (src_off, tgt_off), 0.05)
     np.testing.assert_allclose(placed, kps + np.float32([0.1, 0.0, 0.3 + 0.02 - 0.25]), atol=1e-5)
-    np.testing.assert_allclose(change, 0.23, atol=1e-5)
 
 
 def test_hidden_offset_rule_needs_the_head_and_runs_with_it():

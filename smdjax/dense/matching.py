@@ -37,6 +37,7 @@ cameras are above, +z).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 
 import jax
@@ -63,14 +64,9 @@ class LowConfidenceWarning(UserWarning):
     """Some matched keypoints have a low score or fail the cycle-consistency check."""
 
 
-@nnx.jit
-def _embed_padded(model: PointNet2, points: jax.Array, mask: jax.Array, viewpoints) -> jax.Array:
-    return model(points, mask, viewpoints)
-
-
-@nnx.jit
-def _embed_offsets_padded(model: PointNet2, points: jax.Array, mask: jax.Array, viewpoints):
-    return model(points, mask, viewpoints, offsets=True)
+@functools.partial(nnx.jit, static_argnames="offsets")
+def _embed_padded(model: PointNet2, points: jax.Array, mask: jax.Array, viewpoints, offsets=False):
+    return model(points, mask, viewpoints, offsets=offsets)
 
 
 @jax.jit
@@ -143,7 +139,7 @@ def embed_batch(
         pmask[b, : sub.size] = True
     args = (model, jnp.asarray(padded), jnp.asarray(pmask), _viewpoints(camera_centres, len(clouds)))
     if with_offsets:
-        emb, off = (np.asarray(x) for x in _embed_offsets_padded(*args))
+        emb, off = (np.asarray(x) for x in _embed_padded(*args, offsets=True))
     else:
         emb, off = np.asarray(_embed_padded(*args)), None
     out, offsets = [], []
@@ -416,12 +412,11 @@ def place_hidden_by_layer_offset(source_points, keypoints, match_idx, match_weig
       (``embed_batch(..., with_offsets=True)``); support: [m] as in :func:`displacement_positions`.
 
     Returns:
-      ``(positions (K, 3) [m], change (K,) [m])``: change is how far the predicted offset at the
-      placed anchor differs from the one at the source anchor (how much the layers moved apart).
+      ``(K, 3)`` [m].
     """
     kps = np.asarray(keypoints, np.float32).reshape(-1, 3)
     if kps.shape[0] == 0:
-        return np.zeros((0, 3), np.float32), np.zeros((0,), np.float32)
+        return np.zeros((0, 3), np.float32)
     src_off, tgt_off = (np.asarray(o, np.float32) for o in offsets)
     other = source_points + src_off
     anchor = np.argmin(np.linalg.norm(kps[:, None] - other[None], axis=-1), axis=1)
@@ -429,7 +424,7 @@ def place_hidden_by_layer_offset(source_points, keypoints, match_idx, match_weig
         source_points, source_points[anchor], match_idx, match_weight, target_points, support
     )
     off = np.asarray(_interpolate_offsets(jnp.asarray(placed), jnp.asarray(target_points), jnp.asarray(tgt_off)))
-    return (placed + off).astype(np.float32), np.linalg.norm(off - src_off[anchor], axis=-1)
+    return (placed + off).astype(np.float32)
 
 
 def transfer_keypoints(
@@ -475,10 +470,16 @@ def transfer_keypoints(
     source_points = np.asarray(source_points, np.float32)
     target_points = np.asarray(target_points, np.float32)
     kps = np.asarray(source_keypoints, np.float32).reshape(-1, 3)
-    if embeddings is None:
-        src_emb, tgt_emb = embed_batch(model, [source_points, target_points], camera_centres=camera_centres)
+    clouds = [source_points, target_points]
+    need_offsets = hidden == "offset" and offsets is None
+    if embeddings is None and need_offsets:
+        (src_emb, tgt_emb), offsets = embed_batch(model, clouds, camera_centres=camera_centres, with_offsets=True)
+    elif embeddings is None:
+        src_emb, tgt_emb = embed_batch(model, clouds, camera_centres=camera_centres)
     else:
         src_emb, tgt_emb = (np.asarray(e, np.float32) for e in embeddings)
+        if need_offsets:
+            _, offsets = embed_batch(model, clouds, camera_centres=camera_centres, with_offsets=True)
     query = np.asarray(_interpolate_embeddings(jnp.asarray(kps), jnp.asarray(source_points), jnp.asarray(src_emb)))
     idx, score = match(query, target_points, tgt_emb)
     back, _ = match(tgt_emb[idx], source_points, src_emb)
@@ -496,12 +497,9 @@ def transfer_keypoints(
     if hidden_rule == "lowest":
         positions = drop_hidden_to_lowest_surface(positions, hidden, target_points)
     if hidden_rule == "offset" and hidden.any():
-        if offsets is None:
-            _, offsets = embed_batch(model, [source_points, target_points], camera_centres=camera_centres,
-                                     with_offsets=True)  # fmt: skip
         under = np.flatnonzero(hidden & under_seen_layer(source_points, kps, offsets[0]))
         positions = np.array(positions, np.float32, copy=True)
-        positions[under], _ = place_hidden_by_layer_offset(
+        positions[under] = place_hidden_by_layer_offset(
             source_points, kps[under], all_idx, np.clip(all_score, 0.0, 1.0), target_points, offsets, support * diag
         )
     return _finish(model, positions, idx, score, cycle, spread, hidden, diag, threshold, cycle_tol, warn, "transfer")
