@@ -4,7 +4,8 @@
 # (demo_seed, at rest) is transferred to the held-out instances `seeds` in their committed simulated
 # states (smdjax/dense/eval_states/); max_states: states per instance, evenly spread over the kinds
 # (6 keeps the run to a few minutes on a 2-core CPU; null: all 16). hidden: the placement of the
-# keypoints hidden in the demonstration, "surface" (the agent's) or "lowest" (docs/dense.md "Results").
+# keypoints hidden in the demonstration, "surface" (the agent's), "lowest" or "offset" (a model with the
+# layer-offset head, e.g. smdjax/dense/checkpoints/sim_gpu_offset; docs/dense.md "Results").
 # states_dir: null (the committed held-out states) or "cache" (smdjax.dense.sim_states' cache, simulated
 # when missing: for development seeds, e.g. seeds=[500,501]).
 checkpoint: default
