@@ -11,6 +11,11 @@ clouds) and ``<variant>.tar`` (exported models, histories, loss curves).
 
     python experiments/dense_gpu_job.py --config experiments/conf/dense/train_sim_gpu.yaml --out OUT
     python experiments/dense_gpu_job.py --config experiments/conf/dense/train_sim_gpu.yaml --out /tmp/smoke --smoke
+    python experiments/dense_gpu_job.py --config ... --out OUT --set data.sim_seeds=12 --set finetune.max_seconds=500
+
+``--set KEY=VALUE`` overrides one entry of the config's ``train`` section (dotted path, the value read
+as YAML; every variant gets it), checked before any data is made; the full config each variant
+trained with is recorded in its checkpoint's metadata.
 """
 
 from __future__ import annotations
@@ -38,11 +43,33 @@ def _load_config(path: Path) -> dict:
     return yaml.safe_load(path.read_text())
 
 
-def variant_config(cfg: dict, variant: str, smoke: bool) -> dict:
+def apply_overrides(train: dict, overrides: list[str]) -> dict:
+    """``train`` with each ``"a.b=value"`` of ``overrides`` set (value parsed as YAML; sections created).
+
+    Raises ``ValueError`` naming the override when it has no ``=`` or goes through a value that is
+    not a section; unknown keys are caught by :func:`smdjax.dense.train.train_config_from_dict`."""
+    import yaml
+
+    train = copy.deepcopy(train)
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. data.sim_seeds=12")
+        *parents, leaf = key.split(".")
+        node = train
+        for i, part in enumerate(parents):
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {item!r}: train.{'.'.join(parents[: i + 1])} is a value, not a section")
+        node[leaf] = yaml.safe_load(value)
+    return train
+
+
+def variant_config(cfg: dict, variant: str, smoke: bool, overrides: list[str] = ()) -> dict:
     """The train config of ``variant`` (``xyz``: no normal features; ``offset``: xyz with the layer-offset
-    head and loss, ``NetworkConfig.layer_offset``), shrunk with ``smoke``."""
-    cfg = copy.deepcopy(cfg)
-    train = cfg["train"]
+    head and loss, ``NetworkConfig.layer_offset``), after ``overrides`` (:func:`apply_overrides`),
+    shrunk with ``smoke``."""
+    train = apply_overrides(cfg["train"], list(overrides))
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; known: {VARIANTS}")
     if smoke:
@@ -65,7 +92,7 @@ def train_variant(args) -> None:
     """Child process: train one variant into ``--workdir`` (the data set is already cached)."""
     from smdjax.dense import train as train_lib
 
-    train = variant_config(_load_config(args.config), args.variant, args.smoke)
+    train = variant_config(_load_config(args.config), args.variant, args.smoke, args.set)
     t = time.time()
     train_lib.train_from_config(
         {"workdir": str(args.workdir), "stages": list(train_lib.STAGES), "progress": False, "train": train}
@@ -100,6 +127,47 @@ def speed(model, out: dict) -> None:
     out["blocked_fps_embed_batch_8x4096_ms_per_cloud"] = 1000 * (time.perf_counter() - t) / 40
 
 
+def _trained_models(args, variants) -> dict:
+    """``{"<variant>/<stage>": model}`` of every stage that exported a model."""
+    from smdjax.dense import train as train_lib
+    from smdjax.dense.checkpoint import load_model
+
+    models = {}
+    for v in variants:
+        for s in train_lib.STAGES:
+            path = args.workdir / v / s / "model"
+            if (path / "model.json").is_file():
+                models[f"{v}/{s}"] = load_model(path)
+    return models
+
+
+def dev_eval(args, variants, dataset, trains) -> None:
+    """Every stage of every variant and the xyz baseline on the run's own test sets -> ``eval.json``."""
+    from smdjax.dense import evaluate as ev
+
+    methods = {"xyz": "xyz", **_trained_models(args, variants)}
+    ds = {s: dataset[s] for s in ("test_seen", "test_novel")}
+    results = ev.evaluate_methods(methods, ds, progress=False)
+    print("== development test sets\n" + ev.results_table(results), flush=True)
+    (args.out / "eval.json").write_text(json.dumps({"results": results, "config": trains}, indent=2))
+
+
+def timings(args, variants) -> None:
+    """``embed`` timings of the committed checkpoint and the first variant's fine-tuned model -> ``speed.json``."""
+    import jax
+
+    from smdjax.dense import evaluate as ev
+    from smdjax.dense.checkpoint import DEFAULT_CHECKPOINT, load_model
+
+    timing = {"device": str(jax.devices()[0])}
+    timing["previous_checkpoint_embed_4096"] = ev.embed_speed(load_model(DEFAULT_CHECKPOINT), 4096, 20, None)
+    best = _trained_models(args, variants[:1]).get(f"{variants[0]}/finetune")
+    if best is not None:
+        speed(best, timing)
+    print(json.dumps(timing, indent=2), flush=True)
+    (args.out / "speed.json").write_text(json.dumps(timing, indent=2))
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--config", type=Path, required=True)
@@ -109,6 +177,10 @@ def main():
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--variant", default=None, help=argparse.SUPPRESS)  # child process
     p.add_argument("--smoke", action="store_true", help="tiny data and a few steps (CPU check)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override train.KEY (YAML value)")
+    p.add_argument("--dev-eval", action=argparse.BooleanOptionalAction, default=True,
+                   help="evaluate every stage on the run's own development test sets")  # fmt: skip
+    p.add_argument("--speed", action=argparse.BooleanOptionalAction, default=True, help="time embed after training")
     args = p.parse_args()
     if args.variant is not None:
         return train_variant(args)
@@ -119,8 +191,11 @@ def main():
 
     t_job = time.time()
     variants = args.variants.split(",")
-    trains = {v: variant_config(_load_config(args.config), v, args.smoke) for v in variants}
-    data_cfg = train_lib.train_config_from_dict(trains[variants[0]]).data
+    try:  # every variant's config checked before any data is made
+        trains = {v: variant_config(_load_config(args.config), v, args.smoke, args.set) for v in variants}
+        data_cfg = [train_lib.train_config_from_dict(t) for t in trains.values()][0].data
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"dense_gpu_job: invalid train config (--config {args.config}, --set {args.set}): {e}") from e
     t = time.time()
     dataset = data_lib.load_dataset(data_cfg, progress=False)
     print(f"data generated in {time.time() - t:.0f} s ({args.workers} workers)", flush=True)
@@ -139,7 +214,8 @@ def main():
                 "--variant",
                 v,
             ]
-            + (["--smoke"] if args.smoke else []),
+            + (["--smoke"] if args.smoke else [])
+            + [f"--set={o}" for o in args.set],
             env=env,
         )  # fmt: skip
         for v in variants
@@ -154,28 +230,10 @@ def main():
                     if (d / f).exists():
                         tar.add(d / f, arcname=f"{v}/{s}/{f}")
 
-    import jax
-
-    from smdjax.dense import evaluate as ev
-    from smdjax.dense.checkpoint import DEFAULT_CHECKPOINT, load_model
-
-    methods = {"xyz": "xyz"}
-    for v in variants:
-        for s in train_lib.STAGES:
-            path = args.workdir / v / s / "model"
-            if (path / "model.json").is_file():
-                methods[f"{v}/{s}"] = load_model(path)
-    ds = {s: dataset[s] for s in ("test_seen", "test_novel")}
-    results = ev.evaluate_methods(methods, ds, progress=False)
-    print("== development test sets\n" + ev.results_table(results), flush=True)
-    (args.out / "eval.json").write_text(json.dumps({"results": results, "config": trains}, indent=2))
-    timing = {"device": str(jax.devices()[0])}
-    timing["previous_checkpoint_embed_4096"] = ev.embed_speed(load_model(DEFAULT_CHECKPOINT), 4096, 20, None)
-    best = methods.get(f"{variants[0]}/finetune")
-    if best is not None:
-        speed(best, timing)
-    print(json.dumps(timing, indent=2), flush=True)
-    (args.out / "speed.json").write_text(json.dumps(timing, indent=2))
+    if args.dev_eval:
+        dev_eval(args, variants, dataset, trains)
+    if args.speed:
+        timings(args, variants)
     print(f"job done in {time.time() - t_job:.0f} s", flush=True)
 
 

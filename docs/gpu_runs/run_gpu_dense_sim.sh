@@ -11,9 +11,12 @@
 #   carry [.gpu-e4]: bash docs/gpu_runs/run_gpu_dense_sim.sh          (then again, to collect, until ALL DONE)
 # The first call starts everything detached (setsid); every call waits up to CALL_S seconds and returns what exists
 # so far: $OUT/dense.tgz (logs, JSON) and, once trained, $OUT/<variant>.tar (every stage's exported model, the
-# fine-tuned one with its calibration). SIM_SEEDS must match the config's train.data.sim_seeds.
-# Ran once, on 2026-12-21, in its earlier form (SIM_SEEDS=3, both variants, no calibration step; one call of 541 s
-# after the three copy calls; docs/gpu_runs/dense_sim_gpu_2026-12-21/). This form has not run on a GPU yet.
+# fine-tuned one with its calibration). SIM_SEEDS must match the config's train.data.sim_seeds (JOB_ARGS="--set
+# data.sim_seeds=12 ..." changes it: dense_gpu_job.py's overrides). States simulated beforehand (on another machine,
+# `python -m smdjax.dense.sim_states`) travel in the folder SIM_CARRY (carried; its <config key>/<task>-<seed>.npz
+# are copied into the cache first), so only the missing ones are simulated here.
+# Ran on 2026-12-21 in an earlier form (SIM_SEEDS=3, both variants, no calibration step; docs/gpu_runs/dense_sim_gpu_2026-12-21/)
+# and twice on 2026-12-22 in this form (docs/gpu_runs/dense_sim_gpu_2026-12-22_{xyz,offset}/).
 # Python scripts that start worker processes (the data set's SMDJAX_DENSE_WORKERS) must be files, not standard input:
 # spawned workers re-import their parent's main file.
 REPO=$(pwd)
@@ -22,10 +25,13 @@ CONFIG=${CONFIG:-experiments/conf/dense/train_sim_gpu.yaml}
 SIM_SEEDS=${SIM_SEEDS:-3}
 CAL_SEEDS=${CAL_SEEDS:-500}
 VARIANTS=${VARIANTS:-xyz}
-HIDDEN=${HIDDEN:-surface}   # placement of the demonstration's hidden keypoints in calibration and evaluation
+HIDDEN=${HIDDEN:-auto}   # hidden-keypoint rule in calibration and evaluation; auto: offset for the offset variant, else surface
+JOB_ARGS=${JOB_ARGS:-}      # more dense_gpu_job.py arguments: --set KEY=VALUE overrides, --no-dev-eval, --no-speed
+SIM_CARRY=${SIM_CARRY:-.gpu-sim}
 . docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine; $OUT/machine.txt
 mkdir -p /tmp/dj/logs
 if [ ! -f /tmp/dj/started ]; then
+  if [ -d "$SIM_CARRY" ]; then mkdir -p ~/.cache/smdjax/dense/sim_states && cp -r "$SIM_CARRY"/. ~/.cache/smdjax/dense/sim_states/; fi
   cat > /tmp/dj/all.sh <<EOF
 cd "$REPO"
 t0=\$(date +%s)
@@ -33,13 +39,14 @@ for t in racket peanuts hanger book; do for s in \$(seq 0 \$(($SIM_SEEDS - 1))) 
   xargs -P 16 -n 2 sh -c 'cd /tmp && JAX_PLATFORMS=cpu python -m smdjax.dense.sim_states --tasks \$0 --seeds \$1 \$((\$1 + 1)) \
     > /tmp/dj/logs/sim-\$0-\$1.log 2>&1'   # from /tmp: the installed package (/tmp/pkg), not the checkout's
 echo "sim states: \$(( \$(date +%s) - t0 )) s" >> /tmp/dj/logs/times.txt
-python experiments/dense_gpu_job.py --config $CONFIG --out /tmp/dj/job --workdir /tmp/dj/run --workers 14 --variants $VARIANTS \
+python experiments/dense_gpu_job.py --config $CONFIG --out /tmp/dj/job --workdir /tmp/dj/run --workers 14 --variants $VARIANTS $JOB_ARGS \
   > /tmp/dj/logs/job.log 2>&1
 echo "job rc=\$? at \$(( \$(date +%s) - t0 )) s" >> /tmp/dj/logs/times.txt
 for v in \$(echo $VARIANTS | tr , ' '); do
-  (python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS --hidden $HIDDEN \
+  h=$HIDDEN; if [ \$h = auto ]; then if [ \$v = offset ]; then h=offset; else h=surface; fi; fi
+  (python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS --hidden \$h \
      > /tmp/dj/logs/calibrate_\$v.log 2>&1
-   python experiments/eval_dense.py checkpoint=/tmp/dj/run/\$v/finetune/model output=/tmp/dj/job/heldout_\$v.json progress=false hidden=$HIDDEN \
+   python experiments/eval_dense.py checkpoint=/tmp/dj/run/\$v/finetune/model output=/tmp/dj/job/heldout_\$v.json progress=false hidden=\$h \
      > /tmp/dj/logs/heldout_\$v.log 2>&1
    tar cf /tmp/dj/job/\$v-finetune.tar -C /tmp/dj/run/\$v finetune/model) &
 done; wait
