@@ -1,10 +1,10 @@
 # Sourced by the GPU chain scripts (run from the repository root on the device): once per machine, joins the three
-# carried parts of the Warp/Newton bundle (/tmp/p/part00..02), checks it against .gpu-e4/bundle.sha, unpacks it and the
+# carried parts of the Warp/Newton bundle (/tmp/p/part00..02 and .gpu-e4/part03), checks it against .gpu-e4/bundle.sha, unpacks it and the
 # other wheels of .gpu-e4 into /tmp/site and copies the package to /tmp/pkg (kernels and scenes inside it, as installed);
 # every call then writes the machine's GPU, CPU and package versions to $OUT/machine.txt.
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/pkg:/tmp/site
 if [ ! -f /tmp/setup.done ]; then
-  (cd /tmp/p && cat part00 part01 part02 > bundle.tar)
+  cp .gpu-e4/part0* /tmp/p/ && (cd /tmp/p && cat part0* > bundle.tar)   # the parts in order
   sha256sum /tmp/p/bundle.tar | tee $OUT/bundle_sha.txt
   grep -q "$(cat .gpu-e4/bundle.sha)" $OUT/bundle_sha.txt || { echo "bundle checksum mismatch"; exit 3; }
   mkdir -p /tmp/b /tmp/site && tar xf /tmp/p/bundle.tar -C /tmp/b
