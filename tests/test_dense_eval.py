@@ -33,6 +33,8 @@ def test_reduced_eval_prints_the_table_and_the_last_line(capsys, tmp_path):
     assert model5 > xyz5 + 0.1, row  # the dense model beats nearest-neighbour xyz on held-out bags
     assert row["rigid"]["registration"][2] > 0.9, row  # tool keypoints within 10% of the diagonal
     assert (tmp_path / "e.json").is_file()
+    lo, hi = row["deformable_interval_5"]
+    assert lo <= model5 <= hi, row
     # the per-kind table: max_states=3 of 16 picks the first, a middle and the last state (3 kinds)
     kinds = rec["kinds"]["racket"]
     assert sum(v["keypoints"] for v in kinds.values()) == 3 * 40 and len(kinds) == 3
@@ -82,3 +84,17 @@ def test_held_out_truth_uses_template_coordinates_for_the_peanuts_bag_of_another
     q_same = same.scene.initial_positions()
     truth = K.skeleton_counterparts(demo, same)(q_same[: same.scene.cloth.num_particles])
     np.testing.assert_allclose(truth, q_same[np.asarray(same.deformable_skeleton)], atol=1e-6)
+
+
+def test_state_bootstrap_interval_resamples_states_not_keypoints():
+    # 10 states of 40 keypoints, each state all right or all wrong: the states are the evidence
+    state = np.repeat(np.arange(10), 40)
+    ok = np.repeat(np.arange(10) < 7, 40)
+    lo, hi = K.state_bootstrap_interval(ok, state)
+    assert lo < 0.7 < hi
+    assert hi - lo > 0.35  # about +-0.28 for 7 of 10; a binomial over 400 keypoints would give +-0.045
+    # every state at the same share: no spread from resampling states
+    ok = np.tile(np.arange(40) < 30, 10)
+    assert K.state_bootstrap_interval(ok, state) == pytest.approx([0.75, 0.75])
+    # deterministic for the same inputs
+    assert K.state_bootstrap_interval(ok, state) == K.state_bootstrap_interval(ok, state)

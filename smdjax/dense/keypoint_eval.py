@@ -213,7 +213,8 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
                     xyz=np.linalg.norm(base - truth, axis=1), diag=np.full(truth.shape[0], diag),
                     confidence=res.confidence, score=res.score, cycle=res.cycle_error / _diag(src_cloud),
                     spread=res.spread / _diag(src_cloud), hidden=hidden,
-                    kind=np.full(truth.shape[0], int(states["kind"][i])))  # fmt: skip
+                    kind=np.full(truth.shape[0], int(states["kind"][i])),
+                    state=np.full(truth.shape[0], count))  # fmt: skip
                 count += 1
         out[task] = {side: {k: np.concatenate(v) for k, v in d.items()} for side, d in acc.items()}
         out[task]["states"] = count
@@ -248,8 +249,25 @@ def within(err: np.ndarray, diag: np.ndarray, fraction: float) -> float:
     return float(np.mean(err <= fraction * diag)) if err.size else float("nan")
 
 
+def state_bootstrap_interval(ok: np.ndarray, state: np.ndarray, level: float = 0.95, resamples: int = 2000,
+                             seed: int = 0) -> list[float]:  # fmt: skip
+    """Percentile bootstrap interval of ``ok.mean()`` with the states resampled, not the keypoints.
+
+    The keypoints of one state succeed or fail together (one cloud, one deformation), so a binomial
+    interval over keypoints would be far too narrow; resampling whole states (the clusters) gives the
+    spread a new set of states of the same kinds would show. ``ok (K,)`` bool, ``state (K,)`` int ids."""
+    ids, inverse = np.unique(state, return_inverse=True)
+    hits = np.bincount(inverse, weights=ok.astype(np.float64), minlength=ids.size)
+    counts = np.bincount(inverse, minlength=ids.size).astype(np.float64)
+    pick = np.random.default_rng(seed).integers(0, ids.size, (resamples, ids.size))
+    shares = hits[pick].sum(1) / counts[pick].sum(1)
+    lo, hi = np.quantile(shares, [(1 - level) / 2, (1 + level) / 2])
+    return [float(lo), float(hi)]
+
+
 def summary(results: dict) -> dict:
-    """``{task: {"family", "deformable": {method: [w2.5, w5, w10]}, "rigid": {...}, "keypoints"}}``."""
+    """``{task: {"family", "deformable": {method: [w2.5, w5, w10]}, "rigid": {...}, "keypoints",
+    "deformable_interval_5": [lo, hi]}}`` (the model's share within 5%: :func:`state_bootstrap_interval`)."""
     out = {}
     for task, r in results.items():
         row = {"family": sim_states.TASK_FAMILY[task], "tool": TOOL_NAME[task], "states": r["states"]}
@@ -257,6 +275,9 @@ def summary(results: dict) -> dict:
             d = r[side]
             row[side] = {m: [within(d[m], d["diag"], f) for f in FRACTIONS] for m in methods if m in d}
             row[f"{side}_keypoints"] = int(d["diag"].size) if "diag" in d else 0
+        d = r["deformable"]
+        if "state" in d and d["state"].size:
+            row["deformable_interval_5"] = state_bootstrap_interval(d["model"] <= 0.05 * d["diag"], d["state"])
         out[task] = row
     return out
 
@@ -264,9 +285,10 @@ def summary(results: dict) -> dict:
 def format_table(summ: dict) -> str:
     """Markdown table of :func:`summary` (shares within 2.5 / 5 / 10% of the diagonal)."""
     lines = [
-        "| family (task) | states | skeleton keypoints | dense model 2.5 / 5 / 10% | xyz baseline 2.5 / 5 / 10% "
-        "| tool keypoints | scaled registration 2.5 / 5 / 10% | same body coordinates 2.5 / 5 / 10% |",
-        "|---|---|---|---|---|---|---|---|",
+        "| family (task) | states | skeleton keypoints | dense model 2.5 / 5 / 10% | 5%: 95% interval (states) "
+        "| xyz baseline 2.5 / 5 / 10% | tool keypoints | scaled registration 2.5 / 5 / 10% "
+        "| same body coordinates 2.5 / 5 / 10% |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
 
     def f(v):
@@ -274,8 +296,10 @@ def format_table(summ: dict) -> str:
 
     for task, r in summ.items():
         d, g = r["deformable"], r["rigid"]
+        ci = r.get("deformable_interval_5")
         lines.append(
             f"| {r['family']} ({task}) | {r['states']} | {r['deformable_keypoints']} | {f(d.get('model'))} | "
+            f"{'-' if ci is None else f'{ci[0]:.2f}-{ci[1]:.2f}'} | "
             f"{f(d.get('xyz'))} | {r['rigid_keypoints']} | {f(g.get('registration'))} | {f(g.get('xyz'))} |"
         )
     return "\n".join(lines)
