@@ -28,6 +28,10 @@ def main():
         help="placement of keypoints hidden in the demonstration "
         "(transfer_keypoints(hidden=...)); the calibration holds for that placement",
     )
+    p.add_argument("--hidden-from", default="cloud", choices=("cloud", "mesh"),
+                   help="which demonstration keypoints count as hidden (KeypointEvalConfig.hidden_from)")  # fmt: skip
+    p.add_argument("--yaw-views", nargs="*", type=float, default=[], metavar="DEG",
+                   help="yaw views averaged in every embedding (embed_batch(yaw_views_deg=...))")  # fmt: skip
     p.add_argument("--dry-run", action="store_true", help="fit and print, do not write model.json")
     a = p.parse_args()
     if any(s >= 1000 for s in a.seeds):
@@ -39,7 +43,8 @@ def main():
 
     model = load_model(a.checkpoint)
     model.calibration = None
-    cfg = K.KeypointEvalConfig(seeds=tuple(a.seeds), states_dir=str(sim_states.default_cache_dir()), hidden=a.hidden)
+    cfg = K.KeypointEvalConfig(seeds=tuple(a.seeds), states_dir=str(sim_states.default_cache_dir()), hidden=a.hidden,
+                               hidden_from=a.hidden_from, yaw_views_deg=tuple(a.yaw_views))  # fmt: skip
     res = K.evaluate_keypoints(model, cfg)
     d = {k: np.concatenate([r["deformable"][k] for r in res.values()]) for k in ("score", "cycle", "spread", "hidden")}
     ok = np.concatenate([r["deformable"]["model"] <= 0.05 * r["deformable"]["diag"] for r in res.values()])
@@ -51,6 +56,8 @@ def main():
         **cal.to_dict(),
         "fit_seeds": a.seeds,
         "hidden_rule": a.hidden,
+        "hidden_from": a.hidden_from,
+        "yaw_views_deg": a.yaw_views,
         "fit_keypoints": int(ok.size),
         "fit_share_correct": float(ok.mean()),
     }

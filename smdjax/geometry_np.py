@@ -12,6 +12,8 @@ to rounding. Differences, where host code needs them:
 * :func:`matrix_to_quat` does not fix the sign of ``w`` (``q`` and ``-q`` are the same rotation);
 * :func:`kabsch` returns the rotation matrix and translation (fits that reuse the residuals need
   them); :func:`fit_rigid_transform` returns the pose like its JAX namesake.
+
+Host-only: :func:`ray_triangle_distances` (the first hit of rays on a triangle soup).
 """
 
 from __future__ import annotations
@@ -117,3 +119,26 @@ def fit_rigid_transform(body_points: np.ndarray, world_points: np.ndarray) -> np
     """Least-squares pose ``(7,)`` mapping ``body_points (N, 3)`` onto ``world_points (N, 3)`` (Kabsch)."""
     r, t = kabsch(body_points, world_points)
     return pose_from(t, matrix_to_quat(r))
+
+
+def ray_triangle_distances(
+    origins: np.ndarray, directions: np.ndarray, triangles: np.ndarray, chunk: int = 64
+) -> np.ndarray:
+    """Distance ``(N,)`` [m] along each ray ``origins (N, 3) + t directions (N, 3)`` (unit) to the
+    nearest triangle of ``triangles (F, 3, 3)`` with t > 0 (Moeller-Trumbore); inf where none is hit."""
+    a, e1, e2 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+    out = np.full(len(origins), np.inf)
+    for start in range(0, len(origins), chunk):
+        o, d = origins[start : start + chunk, None, :], directions[start : start + chunk, None, :]
+        p = np.cross(d, e2[None])
+        det = np.einsum("nfk,fk->nf", p, e1)
+        ok = np.abs(det) > 1e-18
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        s = o - a[None]
+        u = np.einsum("nfk,nfk->nf", s, p) * inv
+        q = np.cross(s, e1[None])
+        v = np.einsum("nk,nfk->nf", d[:, 0], q) * inv
+        t = np.einsum("fk,nfk->nf", e2, q) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+        out[start : start + chunk] = np.where(hit, t, np.inf).min(axis=1)
+    return out

@@ -26,6 +26,7 @@ import os
 import numpy as np
 
 from .geometry_np import matrix_to_quat as matrix_to_quat_np
+from .geometry_np import ray_triangle_distances
 from .scenes.cloth import ClothMesh
 from .sim.base import RigidSpec
 
@@ -200,27 +201,6 @@ def sample_surface(mesh: TriangleMesh, count: int, seed: int = 0) -> np.ndarray:
     return _area_samples(mesh, count, seed)[0]
 
 
-def _nearest_hits(origins: np.ndarray, directions: np.ndarray, triangles: np.ndarray, chunk: int = 64) -> np.ndarray:
-    """Distance ``(N,)`` [m] along each ray ``origins (N, 3) + t directions (N, 3)`` (unit) to the
-    nearest triangle of ``triangles (F, 3, 3)`` with t > 0 (Moeller-Trumbore); inf where none is hit."""
-    a, e1, e2 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
-    out = np.full(len(origins), np.inf)
-    for start in range(0, len(origins), chunk):
-        o, d = origins[start : start + chunk, None, :], directions[start : start + chunk, None, :]
-        p = np.cross(d, e2[None])
-        det = np.einsum("nfk,fk->nf", p, e1)
-        ok = np.abs(det) > 1e-18
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        s = o - a[None]
-        u = np.einsum("nfk,nfk->nf", s, p) * inv
-        q = np.cross(s, e1[None])
-        v = np.einsum("nk,nfk->nf", d[:, 0], q) * inv
-        t = np.einsum("fk,nfk->nf", e2, q) * inv
-        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
-        out[start : start + chunk] = np.where(hit, t, np.inf).min(axis=1)
-    return out
-
-
 def mid_surface_points(mesh: TriangleMesh, count: int, seed: int = 0) -> np.ndarray:
     """``count`` points ``(count, 3)`` [m] on the mid-surface of a closed shell's parts.
 
@@ -235,8 +215,8 @@ def mid_surface_points(mesh: TriangleMesh, count: int, seed: int = 0) -> np.ndar
     normal = np.cross(triangles[face, 1] - triangles[face, 0], triangles[face, 2] - triangles[face, 0])
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
     lift = 1e-6 * mesh.diagonal  # off the sample's own face
-    forward = _nearest_hits(points + lift * normal, normal, triangles)
-    backward = _nearest_hits(points - lift * normal, -normal, triangles)
+    forward = ray_triangle_distances(points + lift * normal, normal, triangles)
+    backward = ray_triangle_distances(points - lift * normal, -normal, triangles)
     side = np.where(backward <= forward, -1.0, 1.0)
     across = np.minimum(forward, backward) + lift
     across = np.where(np.isfinite(across), across, 0.0)

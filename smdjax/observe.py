@@ -621,6 +621,31 @@ def _icosphere(radius: float) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+#: How far [m] in front of a point another surface must cut a camera's line of sight to hide it
+#: (a flat bag's two layers lie 4 mm apart; a point on the seen surface is cut at 0).
+HIDDEN_SURFACE_TOL = 0.002
+
+
+def hidden_by_surface(vertices, faces, points, viewpoints, tol: float = HIDDEN_SURFACE_TOL) -> np.ndarray:
+    """``(K,)`` bool: each point is hidden by the surface ``vertices (V, 3) [m], faces (F, 3)`` from
+    every viewpoint ``(C, 3)`` [m]: the segment from the viewpoint to the point crosses the surface
+    more than ``tol`` [m] before reaching it.
+
+    Used on a mesh the caller knows (the demonstration's own object) to tell which of its
+    keypoints its cameras cannot see, however close they lie to a seen surface: the bottom layer
+    of a flat bag is 4 mm under the top, too near for a distance test on the observed cloud.
+    The cameras' field of view is not tested (the object is in view)."""
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+    hidden = np.ones(points.shape[0], bool)
+    for view in np.asarray(viewpoints, np.float64).reshape(-1, 3):
+        ray = points - view
+        dist = np.linalg.norm(ray, axis=1)
+        hit = geometry_np.ray_triangle_distances(np.broadcast_to(view, points.shape), ray / dist[:, None], tri)
+        hidden &= hit < dist - tol
+    return hidden
+
+
 def rigid_mesh(scene, rigid_pose: np.ndarray) -> SceneMesh:
     """The rigid body's camera mesh (:data:`RIGID_ID`, world frame) at ``rigid_pose (7,)``
     ``[px, py, pz, qx, qy, qz, qw]``: its body-frame mesh moved by the pose (the first of :func:`scene_meshes`)."""

@@ -83,6 +83,22 @@ def test_hidden_offset_rule_needs_the_head_and_runs_with_it():
     assert res.positions.shape == (3, 3) and np.all(np.isfinite(res.positions))
 
 
+def test_known_hidden_keypoints_of_a_flat_bag_take_the_offset_rule():
+    # the bottom layer 4 mm under the seen top: within the 1.5 cm distance test, so only a caller that
+    # knows the source object (source_hidden) gets them placed on the other layer
+    top, kps = _two_layers(0.004)
+    net = make_network(OFFSET_NET)
+    res = M.transfer_keypoints(net, top, kps, top, warn=False, hidden="offset")
+    assert not res.hidden.any()
+    res = M.transfer_keypoints(net, top, kps, top, warn=False, hidden="offset", source_hidden=[True, True, False])
+    np.testing.assert_array_equal(res.hidden, [True, True, False])
+    far = kps + np.float32([0, 0, -0.05])  # 5 cm under: hidden by the distance test whatever source_hidden says
+    res = M.transfer_keypoints(net, top, far, top, warn=False, hidden="offset", source_hidden=[True, False, False])
+    assert res.hidden.all()
+    with pytest.raises(ValueError, match="source_hidden has 2 entries for 3 keypoints"):
+        M.transfer_keypoints(net, top, kps, top, warn=False, hidden="offset", source_hidden=[True, False])
+
+
 def test_offset_loss_enters_the_3d_stage_and_needs_labels():
     rng = np.random.default_rng(0)
     n = 48
@@ -118,3 +134,28 @@ def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule():
     cloud = np.random.default_rng(0).uniform(-0.2, 0.2, size=(300, 3)).astype(np.float32)
     (emb,), (off,) = M.embed_batch(model, [cloud], with_offsets=True)
     assert emb.shape == (300, model.config.embed_dim) and off.shape == (300, 3) and np.all(np.isfinite(off))
+
+
+def test_yaw_views_average_turned_copies_and_turn_offsets_back():
+    net = make_network(OFFSET_NET)
+    cloud = np.random.default_rng(0).uniform(-0.2, 0.2, (300, 3)).astype(np.float32) * np.float32([1, 0.7, 0.1])
+    plain_emb, plain_off = M.embed_batch(net, [cloud], with_offsets=True)
+    one_emb, one_off = M.embed_batch(net, [cloud], with_offsets=True, yaw_views_deg=(0.0,))
+    np.testing.assert_allclose(one_emb[0], plain_emb[0], atol=2e-3)
+    np.testing.assert_allclose(one_off[0], plain_off[0], atol=2e-3)
+    # (to float32 rounding: the copy is turned by 0 deg about its centroid)
+    # a view turned by 10 deg is the turned cloud embedded as given; its offsets come back turned by -10 deg
+    r = M._yaw_matrix(10.0)
+    pivot = cloud.mean(0)
+    turned = (cloud - pivot) @ r.T + pivot
+    t_emb, t_off = M.embed_batch(net, [turned], with_offsets=True)
+    v_emb, v_off = M.embed_batch(net, [cloud], with_offsets=True, yaw_views_deg=(10.0,))
+    np.testing.assert_allclose(v_emb[0], t_emb[0], atol=2e-3)
+    np.testing.assert_allclose(v_off[0], t_off[0] @ r, atol=2e-3)
+    # several views: unit rows, one offset per point
+    emb, off = M.embed_batch(net, [cloud, turned], with_offsets=True, yaw_views_deg=(-10.0, 0.0, 10.0))
+    assert [e.shape for e in emb] == [(300, net.config.embed_dim)] * 2 and off[1].shape == (300, 3)
+    np.testing.assert_allclose(np.linalg.norm(emb[0], axis=1), 1.0, atol=1e-5)
+    normals = make_network(dataclasses.replace(TINY_CONFIG, canonical_frame=False, normal_features=True))
+    with pytest.raises(ValueError, match="without normal_features"):
+        M.embed_batch(normals, [cloud], yaw_views_deg=(0.0, 10.0))

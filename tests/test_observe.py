@@ -183,3 +183,25 @@ def test_speed_and_errors():
         observe(cams, [SceneMesh(meshes[0].vertices, meshes[0].faces, 0)], mode="privileged")
     with pytest.raises(ValueError, match="parallel"):
         Camera.from_fov("bad", (0, 0, 1), (0, 0, 0))
+
+
+def _two_sheets(gap):
+    """Two 20 cm squares, ``gap`` [m] apart in z (a flat bag's layers), as one mesh."""
+    sq = np.array([[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0]])
+    vertices = np.concatenate([sq, sq + [0.0, 0.0, gap]])
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    return vertices, faces
+
+
+def test_hidden_by_surface_finds_the_bottom_layer_4_mm_under_the_top():
+    from smdjax.observe import hidden_by_surface
+
+    vertices, faces = _two_sheets(0.004)
+    points = np.array([[0.02, 0.03, 0.004], [0.02, 0.03, 0.0], [0.3, 0.0, 0.0], vertices[4]])
+    above = np.array([[0.5, 0.0, 1.0], [-0.5, 0.2, 0.8]])
+    np.testing.assert_array_equal(hidden_by_surface(vertices, faces, points, above), [False, True, False, False])
+    # hidden means hidden from every viewpoint: a camera below sees the bottom layer
+    below = np.concatenate([above, [[0.0, 0.0, -1.0]]])
+    np.testing.assert_array_equal(hidden_by_surface(vertices, faces, points, below), [False, False, False, False])
+    # a layer nearer than the tolerance does not hide
+    assert not hidden_by_surface(*_two_sheets(0.001), points[1:2], above).any()

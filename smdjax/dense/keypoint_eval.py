@@ -50,7 +50,12 @@ class KeypointEvalConfig:
     """Attributes: tasks; demo_seed (the demonstration instance, at rest); seeds (held-out
     instances); states_dir (cached states, default the committed ones); max_states (per instance,
     evenly spaced over the kinds; None: all); observation_seed; hidden (the placement of keypoints
-    hidden in the demonstration, ``transfer_keypoints(hidden=...)``)."""
+    hidden in the demonstration, ``transfer_keypoints(hidden=...)``); hidden_from (which keypoints
+    are hidden in the demonstration: ``"cloud"``, farther than 1.5 cm from its observed cloud, or
+    ``"mesh"``, behind the demonstration object's own surface from every task camera,
+    :func:`smdjax.observe.hidden_by_surface`: the demonstration is the agent's own object);
+    yaw_views_deg (yaw views averaged in every embedding, ``embed_batch(yaw_views_deg=...)``; empty:
+    one view)."""
 
     tasks: tuple[str, ...] = sim_states.TASKS
     demo_seed: int = 0
@@ -59,6 +64,11 @@ class KeypointEvalConfig:
     max_states: int | None = None
     observation_seed: int = 0
     hidden: str = "surface"
+    hidden_from: str = "cloud"
+    yaw_views_deg: tuple[float, ...] = ()
+
+
+HIDDEN_FROM = ("cloud", "mesh")
 
 
 def write_eval_states(tasks, seeds, directory: Path = EVAL_STATES_DIR, cache_dir=None) -> Path:
@@ -174,6 +184,11 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
         src_cloud = observe_scene(demo, dq, np.asarray(demo.rigid_initial_pose), cameras, rng)
         src_tool = observe_tool(demo, cameras, rng)
         src_kp = dq[np.asarray(demo.deformable_skeleton)]
+        src_hidden = None
+        if cfg.hidden_from == "mesh":
+            src_hidden = obs_lib.hidden_by_surface(
+                dq[: demo.scene.cloth.num_particles], demo.scene.cloth.faces, src_kp, centres
+            )
         rigid_ids = _fps_rows(np.asarray(demo.scene.rigid.mesh_vertices), RIGID_KEYPOINTS)
         src_rkp = np.asarray(demo.scene.rigid.mesh_vertices)[rigid_ids]
         acc: dict = {"deformable": {}, "rigid": {}}
@@ -201,14 +216,16 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
                 truth = truth_at(q[:n_cloth])
                 diag = float(np.linalg.norm(np.ptp(q[:n_cloth], axis=0)))
                 offsets = cfg.hidden == "offset"
-                emb = embed_batch(model, [src_cloud, cloud], camera_centres=centres, with_offsets=offsets)
+                emb = embed_batch(model, [src_cloud, cloud], camera_centres=centres, with_offsets=offsets,
+                                  yaw_views_deg=cfg.yaw_views_deg)  # fmt: skip
                 emb, off = emb if offsets else (emb, None)
                 res = transfer_keypoints(model, src_cloud, src_kp, cloud, warn=False, camera_centres=centres,
-                                         embeddings=emb, hidden=cfg.hidden, offsets=off)  # fmt: skip
+                                         embeddings=emb, hidden=cfg.hidden, offsets=off,
+                                         source_hidden=src_hidden)  # fmt: skip
                 ones = np.ones(src_cloud.shape[0])
                 base, _ = displacement_positions(src_cloud, src_kp, xyz_matches(src_cloud, cloud), ones, cloud,
                                                  SUPPORT_FRACTION * _diag(src_cloud))  # fmt: skip
-                hidden = np.linalg.norm(src_kp[:, None] - src_cloud[None], axis=-1).min(1) > 0.015
+                hidden = res.hidden
                 add("deformable", model=np.linalg.norm(res.positions - truth, axis=1),
                     xyz=np.linalg.norm(base - truth, axis=1), diag=np.full(truth.shape[0], diag),
                     confidence=res.confidence, score=res.score, cycle=res.cycle_error / _diag(src_cloud),
@@ -371,7 +388,8 @@ def format_reliability(rows: list[dict], threshold: float | None) -> str:
 
 
 def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000, 10001, 10002),
-        max_states=None, output=None, progress=True, hidden="surface", states_dir=None) -> dict:  # fmt: skip
+        max_states=None, output=None, progress=True, hidden="surface", states_dir=None,
+        hidden_from="cloud", yaw_views_deg=()) -> dict:  # fmt: skip
     """Entry point of ``experiments/eval_dense.py``: evaluate, print the tables, write JSON.
 
     ``states_dir``: ``None`` (the committed held-out states), ``"cache"`` (the
@@ -383,11 +401,13 @@ def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000,
 
     if hidden not in HIDDEN_RULES:
         raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
+    if hidden_from not in HIDDEN_FROM:
+        raise ValueError(f"hidden_from must be one of {HIDDEN_FROM}, got {hidden_from!r}")
     model = load_model(None if checkpoint in (None, "default") else checkpoint)
     if states_dir == "cache":
         states_dir = str(sim_states.default_cache_dir())
     cfg = KeypointEvalConfig(tuple(tasks), int(demo_seed), tuple(int(s) for s in seeds), states_dir, max_states, 0,
-                             hidden)  # fmt: skip
+                             hidden, hidden_from, tuple(float(a) for a in yaw_views_deg or ()))  # fmt: skip
     results = evaluate_keypoints(model, cfg, progress)
     summ = summary(results)
     rel = reliability(results)

@@ -107,7 +107,13 @@ def _viewpoints(camera_centres, count: int):
 
 
 def embed_batch(
-    model: PointNet2, clouds, masks=None, max_points=DEFAULT_MAX_POINTS, camera_centres=None, with_offsets=False
+    model: PointNet2,
+    clouds,
+    masks=None,
+    max_points=DEFAULT_MAX_POINTS,
+    camera_centres=None,
+    with_offsets=False,
+    yaw_views_deg=(),
 ):
     """Embeddings of several clouds in one network call: a list of ``(N_i, D)`` arrays.
 
@@ -116,6 +122,10 @@ def embed_batch(
       max_points: as in :func:`embed`. camera_centres: optional ``(C, 3)`` [m], shared by all.
       with_offsets: also return the layer offsets (a model with ``NetworkConfig.layer_offset``):
         ``(embeddings, offsets)``, two lists, offsets ``(N_i, 3)`` [m] (zero for masked rows).
+      yaw_views_deg: optional yaw angles [deg]: each cloud is also embedded turned by each angle
+        about the vertical through its centroid (all copies in the same network call), and a
+        point's embedding is the normalised mean over the views, its offset the mean of the views'
+        offsets turned back (:func:`yaw_averaged`). Empty: one view, as given.
     """
     if with_offsets and not model.config.layer_offset:
         raise ValueError("embed_batch(with_offsets=True) needs a model with NetworkConfig.layer_offset")
@@ -123,6 +133,8 @@ def embed_batch(
     masks = [None] * len(clouds) if masks is None else list(masks)
     if len(masks) != len(clouds):
         raise ValueError(f"embed_batch: {len(masks)} masks for {len(clouds)} clouds")
+    if len(yaw_views_deg):
+        return yaw_averaged(model, clouds, masks, max_points, camera_centres, with_offsets, yaw_views_deg)
     checked = [_check_cloud(c, m, "embed_batch") for c, m in zip(clouds, masks)]
     subsets = []
     for _, valid in checked:
@@ -147,6 +159,40 @@ def embed_batch(
         out.append(_unpad(emb[b], points, idx, sub, _interpolate_embeddings))
         if off is not None:
             offsets.append(_unpad(off[b], points, idx, sub, _interpolate_offsets))
+    return (out, offsets) if with_offsets else out
+
+
+def _yaw_matrix(angle_deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], np.float32)
+
+
+def yaw_averaged(model, clouds, masks, max_points, camera_centres, with_offsets, yaw_views_deg):
+    """:func:`embed_batch` over yaw-turned copies of every cloud, averaged per point.
+
+    The network is trained with yaw augmentation, so its embedding of a point should not depend on
+    a small turn of the cloud; averaging the views cancels part of what does (development seeds:
+    docs/dense.md "Results"). The copies turn about the vertical through each cloud's centroid of
+    valid points. A model with normal features sees the camera centres, which would have to turn
+    with each cloud: not supported.
+    """
+    if model.config.normal_features:
+        raise ValueError("yaw_views_deg needs a model without normal_features (the cameras would turn with the clouds)")
+    turns = [_yaw_matrix(a) for a in yaw_views_deg]
+    views = []
+    for points, mask in zip(clouds, masks):
+        points, valid = _check_cloud(points, mask, "embed_batch")
+        pivot = points[valid].mean(0) if valid.any() else np.zeros(3, np.float32)
+        views += [((points - pivot) @ r.T + pivot).astype(np.float32) for r in turns]
+    res = embed_batch(model, views, [m for m in masks for _ in turns], max_points, camera_centres, with_offsets)
+    emb, off = res if with_offsets else (res, None)
+    n = len(turns)
+    out, offsets = [], []
+    for i in range(len(clouds)):
+        mean = np.mean(emb[i * n : (i + 1) * n], axis=0)
+        out.append((mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)).astype(np.float32))
+        if off is not None:  # an offset turned with the cloud: turn it back (row vectors: o @ r)
+            offsets.append(np.mean([o @ r for o, r in zip(off[i * n : (i + 1) * n], turns)], axis=0).astype(np.float32))
     return (out, offsets) if with_offsets else out
 
 
@@ -220,6 +266,7 @@ class KeypointMatch:
       low_confidence: ``(K,)`` bool, not to be used as an anchor (see the module doc).
       score: ``(K,)`` best-match cosine score in ``[-1, 1]``.
       spread: ``(K,)`` [m] disagreement of the neighbourhood's displacements (0 for other placements).
+      hidden: ``(K,)`` bool, the keypoints taken as hidden in the source (a calibration feature).
     """
 
     positions: np.ndarray
@@ -229,6 +276,7 @@ class KeypointMatch:
     low_confidence: np.ndarray
     score: np.ndarray | None = None
     spread: np.ndarray | None = None
+    hidden: np.ndarray | None = None
 
     def __iter__(self):
         yield self.positions
@@ -298,6 +346,7 @@ def _finish(model, positions, idx, score, cycle, spread, hidden, diag, threshold
         low_confidence=np.asarray(low, bool),
         score=np.asarray(score, np.float32),
         spread=np.asarray(spread, np.float32),
+        hidden=np.asarray(hidden, bool),
     )
     if warn and result.any_low_confidence:
         warnings.warn(
@@ -441,6 +490,8 @@ def transfer_keypoints(
     embeddings=None,
     hidden: str = "surface",
     offsets=None,
+    source_hidden=None,
+    yaw_views_deg=(),
 ) -> KeypointMatch:
     """Transfer keypoints given as positions on a source cloud to a (novel) target object.
 
@@ -457,6 +508,14 @@ def transfer_keypoints(
         above them), ``"lowest"`` (:func:`drop_hidden_to_lowest_surface` after the placement) or
         ``"offset"`` (:func:`place_hidden_by_layer_offset`; a model with ``layer_offset``).
       offsets: optional precomputed ``(source (N, 3), target (M, 3))`` [m] layer offsets (``"offset"``).
+      source_hidden: optional ``(K,)`` bool, the keypoints known to lie under another layer of the
+        source's cloth, when the caller knows the source object (a demonstration's own mesh seen
+        from its cameras: :func:`smdjax.observe.hidden_by_surface`). They are hidden in addition to
+        those farther than :data:`HIDDEN_TOL` from every source point (which misses a flat bag's
+        bottom layer, 4 mm under the seen top), and ``hidden="offset"`` places them on the other
+        layer without the :func:`under_seen_layer` test (which the far ones need: they may lie
+        behind an occluder instead).
+      yaw_views_deg: yaw views averaged when the embeddings are computed here (:func:`embed_batch`).
 
     Returns:
       :class:`KeypointMatch` on the target.
@@ -473,19 +532,27 @@ def transfer_keypoints(
     clouds = [source_points, target_points]
     need_offsets = hidden == "offset" and offsets is None
     if embeddings is None and need_offsets:
-        (src_emb, tgt_emb), offsets = embed_batch(model, clouds, camera_centres=camera_centres, with_offsets=True)
+        (src_emb, tgt_emb), offsets = embed_batch(
+            model, clouds, camera_centres=camera_centres, with_offsets=True, yaw_views_deg=yaw_views_deg
+        )
     elif embeddings is None:
-        src_emb, tgt_emb = embed_batch(model, clouds, camera_centres=camera_centres)
+        src_emb, tgt_emb = embed_batch(model, clouds, camera_centres=camera_centres, yaw_views_deg=yaw_views_deg)
     else:
         src_emb, tgt_emb = (np.asarray(e, np.float32) for e in embeddings)
         if need_offsets:
-            _, offsets = embed_batch(model, clouds, camera_centres=camera_centres, with_offsets=True)
+            _, offsets = embed_batch(
+                model, clouds, camera_centres=camera_centres, with_offsets=True, yaw_views_deg=yaw_views_deg
+            )
     query = np.asarray(_interpolate_embeddings(jnp.asarray(kps), jnp.asarray(source_points), jnp.asarray(src_emb)))
     idx, score = match(query, target_points, tgt_emb)
     back, _ = match(tgt_emb[idx], source_points, src_emb)
     cycle = np.linalg.norm(source_points[back] - kps, axis=-1).astype(np.float32)
     diag = _diagonal(source_points)
-    hidden_rule, hidden = hidden, _hidden(source_points, kps, HIDDEN_TOL)
+    hidden_rule, far = hidden, _hidden(source_points, kps, HIDDEN_TOL)
+    known = np.zeros(kps.shape[0], bool) if source_hidden is None else np.asarray(source_hidden, bool).reshape(-1)
+    if known.shape[0] != kps.shape[0]:
+        raise ValueError(f"source_hidden has {known.shape[0]} entries for {kps.shape[0]} keypoints")
+    hidden = far | known
     if placement == "displacement" or hidden_rule == "offset":
         all_idx, all_score = match(src_emb, target_points, tgt_emb)
     if placement == "match":
@@ -497,7 +564,8 @@ def transfer_keypoints(
     if hidden_rule == "lowest":
         positions = drop_hidden_to_lowest_surface(positions, hidden, target_points)
     if hidden_rule == "offset" and hidden.any():
-        under = np.flatnonzero(hidden & under_seen_layer(source_points, kps, offsets[0]))
+        # known ones lie under a layer; far ones may lie behind an occluder instead
+        under = np.flatnonzero(known | (far & under_seen_layer(source_points, kps, offsets[0])))
         positions = np.array(positions, np.float32, copy=True)
         positions[under] = place_hidden_by_layer_offset(
             source_points, kps[under], all_idx, np.clip(all_score, 0.0, 1.0), target_points, offsets, support * diag

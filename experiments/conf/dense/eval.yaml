@@ -6,6 +6,11 @@
 # (6 keeps the run to a few minutes on a 2-core CPU; null: all 16). hidden: the placement of the
 # keypoints hidden in the demonstration, "surface" (the agent's), "lowest" or "offset" (a model with the
 # layer-offset head, e.g. smdjax/dense/checkpoints/sim_gpu_offset; docs/dense.md "Results").
+# hidden_from: which demonstration keypoints count as hidden: "cloud" (farther than 1.5 cm from the
+# demonstration's observed cloud) or "mesh" (behind the demonstration object's own surface from every
+# task camera; catches a flat bag's bottom layer 4 mm under the top).
+# yaw_views_deg: yaw angles [deg] of extra views of every cloud whose embeddings are averaged (e.g.
+# [-15, -7.5, 0, 7.5, 15]; [] one view; models without normal features).
 # states_dir: null (the committed held-out states) or "cache" (smdjax.dense.sim_states' cache, simulated
 # when missing: for development seeds, e.g. seeds=[500,501]).
 checkpoint: default
@@ -16,4 +21,6 @@ max_states: 6
 output: outputs/dense_eval.json
 progress: true
 hidden: surface
+hidden_from: cloud
+yaw_views_deg: []
 states_dir: null
