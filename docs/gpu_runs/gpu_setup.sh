@@ -1,4 +1,4 @@
-# Sourced by the GPU chain scripts (run from the repository root on the device): once per machine, joins the three
+# Sourced by the GPU chain scripts (run from the repository root on the device): once per machine, joins the four
 # carried parts of the Warp/Newton bundle (/tmp/p/part00..02 and .gpu-e4/part03), checks it against .gpu-e4/bundle.sha, unpacks it and the
 # other wheels of .gpu-e4 into /tmp/site and copies the package to /tmp/pkg (kernels and scenes inside it, as installed);
 # every call then writes the machine's GPU, CPU and package versions to $OUT/machine.txt.

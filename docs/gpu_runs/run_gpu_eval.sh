@@ -9,7 +9,7 @@
 # already stored under /tmp/eval, and copies everything done so far to $OUT.
 # Carries, in calls in quick succession (the machine stays warm 30 s between calls): .gpu-e1/part00, .gpu-e2/part01,
 # .gpu-e3/part02 (the Warp/Newton wheels of docs/gpu_runs/prepare_eval_bundle.sh; each call only runs
-# `mkdir -p /tmp/p && cp .gpu-eN/part0* /tmp/p/`), then .gpu-e4 (bundle.sha and the other wheels for Python 3.12:
+# `mkdir -p /tmp/p && cp .gpu-eN/part0* /tmp/p/`), then .gpu-e4 (the last part part03, bundle.sha and the other wheels for Python 3.12:
 # mujoco, mujoco-mjx, trimesh, hydra-core, omegaconf, ...; the machine has jax, flax, optax) with this script.
 REPO=$(pwd)
 END=$(( $(date +%s) + ${BUDGET_S:-560} ))
