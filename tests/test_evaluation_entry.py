@@ -50,6 +50,7 @@ def test_evaluate_config_selects_every_task_and_lists_every_method():
         assert set(cfg.paper.baseline.methods) | set(cfg.paper.ablation.methods) <= set(cfg.methods)
 
 
+@pytest.mark.slow  # one full episode through the entry point, about two minutes
 def test_quick_evaluation_of_one_episode(tmp_path):
     out = tmp_path / "eval"
     results = _evaluate(out, "eval.methods=[ours]", "eval.workers=0")

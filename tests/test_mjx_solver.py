@@ -71,6 +71,7 @@ def test_adapter_equals_mjx_step_and_differentiates(model_and_data):
     assert np.isfinite(float(grad)) and float(grad) > 0.0
 
 
+@pytest.mark.slow  # about a minute of MJX compilation for one regression
 def test_float32_gradients_stay_finite_once_the_solver_has_converged():
     """Regression: a held cloth corner (grasp spring) plus free fall converges within the warm start
     after a few substeps; MJX's line search from a converged iterate has a ~0 search direction and
