@@ -15,7 +15,12 @@ clouds) and ``<variant>.tar`` (exported models, histories, loss curves).
 
 ``--set KEY=VALUE`` overrides one entry of the config's ``train`` section (dotted path, the value read
 as YAML; every variant gets it), checked before any data is made; the full config each variant
-trained with is recorded in its checkpoint's metadata.
+trained with is recorded in its checkpoint's metadata. ``--init-from CHECKPOINT`` fine-tunes an
+exported model further instead (teacher and distillation skipped; its network must equal every
+variant's student network, checked before any data is made), e.g. a committed model on more data:
+
+    python experiments/dense_gpu_job.py --config ... --out OUT --variants offset \
+        --init-from smdjax/dense/checkpoints/sim_gpu_offset --set data.sim_seeds=12 --set finetune.learning_rate=0.0003
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import copy
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -93,11 +99,30 @@ def train_variant(args) -> None:
     from smdjax.dense import train as train_lib
 
     train = variant_config(_load_config(args.config), args.variant, args.smoke, args.set)
+    stages = list(train_lib.STAGES)
+    if args.init_from is not None:  # fine-tune further a trained model: it stands in for the distilled one
+        start = args.workdir / "distill" / "model"
+        if not (start / "model.json").is_file():
+            shutil.copytree(args.init_from, start, dirs_exist_ok=True)
+        stages = ["finetune"]
     t = time.time()
-    train_lib.train_from_config(
-        {"workdir": str(args.workdir), "stages": list(train_lib.STAGES), "progress": False, "train": train}
-    )
+    train_lib.train_from_config({"workdir": str(args.workdir), "stages": stages, "progress": False, "train": train})
     print(f"[{args.variant}] training done in {time.time() - t:.0f} s", flush=True)
+
+
+def check_init_from(path: Path, configs: dict) -> None:
+    """Raise ``ValueError`` unless ``path`` loads (checksum included) with every variant's student network.
+
+    ``configs``: ``{variant: TrainConfig}``; every field of :class:`smdjax.dense.network.NetworkConfig`
+    is compared (the checkpoint's network is the one that trains on)."""
+    from smdjax.dense.checkpoint import load_model
+
+    net = load_model(path).config
+    for variant, cfg in configs.items():
+        want = cfg.student_network
+        diff = [f.name for f in dataclasses.fields(net) if getattr(net, f.name) != getattr(want, f.name)]
+        if diff:
+            raise ValueError(f"--init-from {path}: its network differs from variant {variant!r}'s in {diff}")
 
 
 def speed(model, out: dict) -> None:
@@ -181,6 +206,8 @@ def main():
     p.add_argument("--dev-eval", action=argparse.BooleanOptionalAction, default=True,
                    help="evaluate every stage on the run's own development test sets")  # fmt: skip
     p.add_argument("--speed", action=argparse.BooleanOptionalAction, default=True, help="time embed after training")
+    p.add_argument("--init-from", type=Path, default=None, metavar="CHECKPOINT",
+                   help="fine-tune this exported model further (no teacher or distillation stage)")  # fmt: skip
     args = p.parse_args()
     if args.variant is not None:
         return train_variant(args)
@@ -194,6 +221,8 @@ def main():
     try:  # every variant's config checked before any data is made
         trains = {v: variant_config(_load_config(args.config), v, args.smoke, args.set) for v in variants}
         data_cfg = [train_lib.train_config_from_dict(t) for t in trains.values()][0].data
+        if args.init_from is not None:
+            check_init_from(args.init_from, {v: train_lib.train_config_from_dict(t) for v, t in trains.items()})
     except (TypeError, ValueError) as e:
         raise SystemExit(f"dense_gpu_job: invalid train config (--config {args.config}, --set {args.set}): {e}") from e
     t = time.time()
@@ -215,6 +244,7 @@ def main():
                 v,
             ]
             + (["--smoke"] if args.smoke else [])
+            + ([f"--init-from={args.init_from}"] if args.init_from is not None else [])
             + [f"--set={o}" for o in args.set],
             env=env,
         )  # fmt: skip

@@ -26,7 +26,9 @@ SIM_SEEDS=${SIM_SEEDS:-3}
 CAL_SEEDS=${CAL_SEEDS:-500}
 VARIANTS=${VARIANTS:-xyz}
 HIDDEN=${HIDDEN:-auto}   # hidden-keypoint rule in calibration and evaluation; auto: offset for the offset variant, else surface
-JOB_ARGS=${JOB_ARGS:-}      # more dense_gpu_job.py arguments: --set KEY=VALUE overrides, --no-dev-eval, --no-speed
+JOB_ARGS=${JOB_ARGS:-}      # more dense_gpu_job.py arguments: --set KEY=VALUE overrides, --no-dev-eval, --no-speed, --init-from
+CAL_ARGS=${CAL_ARGS:-}      # more dense_calibrate.py arguments, e.g. "--hidden-from mesh --yaw-views -10 0 10"
+EVAL_ARGS=${EVAL_ARGS:-}    # more eval_dense.py overrides, the same configuration: "hidden_from=mesh yaw_views_deg=[-10,0,10]"
 SIM_CARRY=${SIM_CARRY:-.gpu-sim}
 . docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine; $OUT/machine.txt
 mkdir -p /tmp/dj/logs
@@ -44,9 +46,9 @@ python experiments/dense_gpu_job.py --config $CONFIG --out /tmp/dj/job --workdir
 echo "job rc=\$? at \$(( \$(date +%s) - t0 )) s" >> /tmp/dj/logs/times.txt
 for v in \$(echo $VARIANTS | tr , ' '); do
   h=$HIDDEN; if [ \$h = auto ]; then if [ \$v = offset ]; then h=offset; else h=surface; fi; fi
-  (python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS --hidden \$h \
+  (python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS --hidden \$h $CAL_ARGS \
      > /tmp/dj/logs/calibrate_\$v.log 2>&1
-   python experiments/eval_dense.py checkpoint=/tmp/dj/run/\$v/finetune/model output=/tmp/dj/job/heldout_\$v.json progress=false hidden=\$h \
+   python experiments/eval_dense.py checkpoint=/tmp/dj/run/\$v/finetune/model output=/tmp/dj/job/heldout_\$v.json progress=false hidden=\$h $EVAL_ARGS \
      > /tmp/dj/logs/heldout_\$v.log 2>&1
    tar cf /tmp/dj/job/\$v-finetune.tar -C /tmp/dj/run/\$v finetune/model) &
 done; wait
