@@ -124,13 +124,15 @@ def test_offset_loss_enters_the_3d_stage_and_needs_labels():
         tr.triplet_loss(model, batch, jax.random.key(0), cfg, planar=False, with_c2f=True)
 
 
-def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule():
+@pytest.mark.parametrize("name", ["sim_gpu_offset", "sim_gpu_offset12"])
+def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule(name):
     from smdjax.dense import checkpoint
 
-    path = checkpoint.DEFAULT_CHECKPOINT.parent / "sim_gpu_offset"
+    path = checkpoint.DEFAULT_CHECKPOINT.parent / name
     model = checkpoint.load_model(path)
     assert model.config.layer_offset
-    assert checkpoint.read_metadata(path)["metadata"]["calibration"]["hidden_rule"] == "offset"
+    cal = checkpoint.read_metadata(path)["metadata"]["calibration"]
+    assert cal["hidden_rule"] == "offset" and cal["hidden_from"] == "mesh" and cal["yaw_views_deg"] == [-10, 0, 10]
     cloud = np.random.default_rng(0).uniform(-0.2, 0.2, size=(300, 3)).astype(np.float32)
     (emb,), (off,) = M.embed_batch(model, [cloud], with_offsets=True)
     assert emb.shape == (300, model.config.embed_dim) and off.shape == (300, 3) and np.all(np.isfinite(off))
