@@ -100,7 +100,7 @@ def train_variant(args) -> None:
 
     train = variant_config(_load_config(args.config), args.variant, args.smoke, args.set)
     stages = list(train_lib.STAGES)
-    if args.init_from is not None:  # fine-tune further a trained model: it stands in for the distilled one
+    if args.init_from is not None:  # the trained model stands in for the distilled one
         start = args.workdir / "distill" / "model"
         if not (start / "model.json").is_file():
             shutil.copytree(args.init_from, start, dirs_exist_ok=True)
@@ -115,9 +115,12 @@ def check_init_from(path: Path, configs: dict) -> None:
 
     ``configs``: ``{variant: TrainConfig}``; every field of :class:`smdjax.dense.network.NetworkConfig`
     is compared (the checkpoint's network is the one that trains on)."""
-    from smdjax.dense.checkpoint import load_model
+    from smdjax.dense.checkpoint import CheckpointError, load_model
 
-    net = load_model(path).config
+    try:
+        net = load_model(path).config
+    except CheckpointError as e:
+        raise ValueError(f"--init-from {path}: {e}") from e
     for variant, cfg in configs.items():
         want = cfg.student_network
         diff = [f.name for f in dataclasses.fields(net) if getattr(net, f.name) != getattr(want, f.name)]

@@ -34,3 +34,5 @@ def test_init_from_accepts_the_same_network_and_names_what_differs():
     job.check_init_from(OFFSET_CHECKPOINT, {"offset": _config("offset")})
     with pytest.raises(ValueError, match=r"variant 'xyz'.*layer_offset"):
         job.check_init_from(OFFSET_CHECKPOINT, {"xyz": _config("xyz")})
+    with pytest.raises(ValueError, match="--init-from .*no_such_model"):
+        job.check_init_from(OFFSET_CHECKPOINT.parent / "no_such_model", {"offset": _config("offset")})
