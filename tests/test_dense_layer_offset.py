@@ -124,7 +124,7 @@ def test_offset_loss_enters_the_3d_stage_and_needs_labels():
         tr.triplet_loss(model, batch, jax.random.key(0), cfg, planar=False, with_c2f=True)
 
 
-@pytest.mark.parametrize("name", ["sim_gpu_offset", "sim_gpu_offset12"])
+@pytest.mark.parametrize("name", ["sim_gpu_offset", "sim_gpu_offset24"])
 def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule(name):
     from smdjax.dense import checkpoint
 

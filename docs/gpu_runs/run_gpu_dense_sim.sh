@@ -17,6 +17,8 @@
 # are copied into the cache first), so only the missing ones are simulated here.
 # Ran on 2026-12-21 in an earlier form (SIM_SEEDS=3, both variants, no calibration step; docs/gpu_runs/dense_sim_gpu_2026-12-21/)
 # and twice on 2026-12-22 in this form (docs/gpu_runs/dense_sim_gpu_2026-12-22_{xyz,offset}/).
+# and, continuing a shipped model (--init-from), on 2026-12-23 and 2026-12-24 (dense_sim_gpu_2026-12-23_offset12/,
+# dense_sim_gpu_2026-12-24_offset24/; docs/dense.md "Training").
 # Python scripts that start worker processes (the data set's SMDJAX_DENSE_WORKERS) must be files, not standard input:
 # spawned workers re-import their parent's main file.
 REPO=$(pwd)

@@ -12,7 +12,7 @@
 # task camera; catches a flat bag's bottom layer 4 mm under the top).
 # yaw_views_deg: yaw angles [deg] of the views of every cloud whose embeddings are averaged (e.g.
 # [-10, 0, 10]; [] one view; models without normal features). The best configuration measured:
-#   python experiments/eval_dense.py checkpoint=smdjax/dense/checkpoints/sim_gpu_offset hidden=offset \
+#   python experiments/eval_dense.py checkpoint=smdjax/dense/checkpoints/sim_gpu_offset24 hidden=offset \
 #     hidden_from=mesh "yaw_views_deg=[-10,0,10]"
 # states_dir: null (the committed held-out states) or "cache" (smdjax.dense.sim_states' cache, simulated
 # when missing: for development seeds, e.g. seeds=[500,501]).
