@@ -124,6 +124,39 @@ def test_scaled_icp_recovers_a_stretched_tool():
     assert res.confidence[corners[:, 2] > 0].mean() > res.confidence[corners[:, 2] < 0].mean() - 1e-6
 
 
+def _scoop(handle, bowl, n, seed):
+    """A handle box ``(handle, 0.01, 0.01)`` [m] long in x, then a wider bowl box ``(bowl, 0.05, 0.03)``:
+    points on both surfaces, the bowl starting at x = 0; and the keypoints at fixed fractions of each part."""
+    h = _box_cloud(np.array([handle / 2, 0.01, 0.01]), n // 2, seed) + np.float32([-handle / 2, 0, 0])
+    b = _box_cloud(np.array([bowl / 2, 0.05, 0.03]), n - n // 2, seed + 1) + np.float32([bowl / 2, 0, 0])
+    frac = np.array([0.1, 0.5, 0.9])
+    kps = np.concatenate([np.stack([-handle * (1 - frac), 0 * frac, 0 * frac], 1),
+                          np.stack([bowl * frac, 0 * frac, 0 * frac], 1)])  # fmt: skip
+    return np.concatenate([h, b]), kps
+
+
+def test_axis_warp_lets_two_parts_scale_differently():
+    from smdjax.dense.rigid import fit_axis_warp
+
+    src, src_kp = _scoop(0.20, 0.10, 3000, 0)
+    # a shorter handle and a longer bowl: no per-axis scaling maps one tool onto the other
+    tgt, tgt_kp = _scoop(0.16, 0.12, 3000, 2)
+    diag = float(np.linalg.norm(np.ptp(tgt, axis=0)))
+    box = transfer_rigid_keypoints(src, src_kp, tgt)
+    warped = transfer_rigid_keypoints(src, src_kp, tgt, axis_warp=True)
+    box_err = np.linalg.norm(box.positions - tgt_kp, axis=1)
+    warp_err = np.linalg.norm(warped.positions - tgt_kp, axis=1)
+    assert box_err.max() > 0.05 * diag  # the handle/bowl junction moved by 2.4 cm of a 0.29 m tool
+    assert warp_err.max() < 0.025 * diag, warp_err
+    assert warped.fitness >= box.fitness
+    np.testing.assert_allclose(warped.scale, box.scale)  # the map before the warp is reported
+    # the same shape: the identity warp, the box map unchanged
+    same = transfer_rigid_keypoints(src, src_kp, _scoop(0.20, 0.10, 3000, 5)[0], axis_warp=True)
+    assert np.linalg.norm(same.positions - src_kp, axis=1).max() < 0.02 * diag
+    axis, lo, length, knot_u, knot_v = fit_axis_warp(tgt, tgt)
+    assert axis == 0 and knot_u == knot_v
+
+
 def test_calibration_fit_and_reliability():
     rng = np.random.default_rng(0)
     score = rng.uniform(-1, 1, 4000)

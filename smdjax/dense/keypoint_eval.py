@@ -16,9 +16,9 @@ v = 0.333; seed 10001, 7 cells: v = 0.429, 2.5 cm apart). For the tool, the same
 
 Methods: ``model`` (:func:`smdjax.dense.transfer_keypoints`) and ``xyz`` (the same placement with
 matches by nearest neighbour after centring and scaling both clouds into the unit ball); for the
-tool, the per-axis scaled registration (:func:`smdjax.dense.rigid.transfer_rigid_keypoints`)
-against ``xyz`` (the keypoint kept at the same body-frame coordinates: the new tool taken for the
-demonstration's).
+tool, the per-axis scaled registration (:func:`smdjax.dense.rigid.transfer_rigid_keypoints`), the
+same followed by its long-axis warp (``axis_warp=True``) and ``xyz`` (the keypoint kept at the same
+body-frame coordinates: the new tool taken for the demonstration's).
 
 The held-out states ship with the package (``smdjax/dense/eval_states/``, ~1 MB, see
 :func:`write_eval_states`), so the default evaluation needs no simulation.
@@ -167,7 +167,7 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
     """Per task: errors and diagonals of every transferred keypoint, both methods, both sides.
 
     Returns ``{task: {"deformable": {"model": err, "xyz": err, "diag": d, "confidence": c,
-    "score", "cycle", "spread", "hidden"}, "rigid": {"registration": err, "xyz": err, "diag": d,
+    "score", "cycle", "spread", "hidden"}, "rigid": {"registration": err, "axis_warp": err, "xyz": err, "diag": d,
     "confidence": c}, "states": n}}`` (arrays over all keypoints of all states).
     """
     from smdjax.dense.matching import SUPPORT_FRACTION, displacement_positions, embed_batch, transfer_keypoints
@@ -207,7 +207,9 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
             rv = np.asarray(inst.scene.rigid.mesh_vertices, np.float64)[rigid_ids]
             rdiag = float(np.linalg.norm(np.ptp(np.asarray(inst.scene.rigid.mesh_vertices), axis=0)))
             rt = transfer_rigid_keypoints(src_tool, src_rkp, tool)
+            warped = transfer_rigid_keypoints(src_tool, src_rkp, tool, axis_warp=True).positions
             add("rigid", registration=np.linalg.norm(rt.positions - rv, axis=1),
+                axis_warp=np.linalg.norm(warped - rv, axis=1),
                 xyz=np.linalg.norm(src_rkp - rv, axis=1),
                 diag=np.full(rv.shape[0], rdiag), confidence=rt.confidence)  # fmt: skip
             for i in _state_subset(states["q"].shape[0], cfg.max_states):
@@ -288,7 +290,7 @@ def summary(results: dict) -> dict:
     out = {}
     for task, r in results.items():
         row = {"family": sim_states.TASK_FAMILY[task], "tool": TOOL_NAME[task], "states": r["states"]}
-        for side, methods in (("deformable", ("model", "xyz")), ("rigid", ("registration", "xyz"))):
+        for side, methods in (("deformable", ("model", "xyz")), ("rigid", ("registration", "axis_warp", "xyz"))):
             d = r[side]
             row[side] = {m: [within(d[m], d["diag"], f) for f in FRACTIONS] for m in methods if m in d}
             row[f"{side}_keypoints"] = int(d["diag"].size) if "diag" in d else 0
@@ -304,8 +306,8 @@ def format_table(summ: dict) -> str:
     lines = [
         "| family (task) | states | skeleton keypoints | dense model 2.5 / 5 / 10% | 5%: 95% interval (states) "
         "| xyz baseline 2.5 / 5 / 10% | tool keypoints | scaled registration 2.5 / 5 / 10% "
-        "| same body coordinates 2.5 / 5 / 10% |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| axis-warped registration 2.5 / 5 / 10% | same body coordinates 2.5 / 5 / 10% |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def f(v):
@@ -317,7 +319,8 @@ def format_table(summ: dict) -> str:
         lines.append(
             f"| {r['family']} ({task}) | {r['states']} | {r['deformable_keypoints']} | {f(d.get('model'))} | "
             f"{'-' if ci is None else f'{ci[0]:.2f}-{ci[1]:.2f}'} | "
-            f"{f(d.get('xyz'))} | {r['rigid_keypoints']} | {f(g.get('registration'))} | {f(g.get('xyz'))} |"
+            f"{f(d.get('xyz'))} | {r['rigid_keypoints']} | {f(g.get('registration'))} | {f(g.get('axis_warp'))} | "
+            f"{f(g.get('xyz'))} |"
         )
     return "\n".join(lines)
 

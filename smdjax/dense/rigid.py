@@ -14,6 +14,12 @@ residual: a thin shell slides along itself. Each keypoint is mapped by it; its c
 share of the source points around it (within ``support`` x the source diagonal) that land on the target cloud (within
 ``tolerance`` x the target diagonal): a keypoint on a part that does not fit, or was not seen, gets
 a low confidence.
+
+With ``axis_warp`` the box map is followed by a monotonic piecewise-linear warp of the longest body
+axis (:func:`fit_axis_warp`): a tool made of parts whose lengths change independently (a scoop's
+handle and bowl, a racket's handle and head) is not a per-axis scaling of another, and one knot
+lets the two parts scale differently. The knot is where the clouds' cross-section profiles (the
+widths across the other two axes along the long one) agree best.
 """
 
 from __future__ import annotations
@@ -74,6 +80,76 @@ def _fit(src, dst, scale, rotate: bool) -> tuple[np.ndarray, np.ndarray, np.ndar
     return rot, scale, t
 
 
+#: Bins of the cross-section profile along the long axis, and the grid of the knot's target
+#: position (normalised positions along the target's robust box).
+PROFILE_BINS = 30
+WARP_KNOTS = np.linspace(0.05, 0.95, 91)
+
+
+def _profile(points: np.ndarray, axis: int, lo: float, length: float) -> np.ndarray | None:
+    """``(PROFILE_BINS, 2)`` [m] widths (5-95% percentiles) across the other two axes in bins of
+    ``axis`` over ``[lo, lo + length]``; empty bins interpolated; ``None`` with fewer than 2 filled."""
+    others = [a for a in range(3) if a != axis]
+    b = np.clip(((points[:, axis] - lo) / length * PROFILE_BINS).astype(int), 0, PROFILE_BINS - 1)
+    widths = np.zeros((PROFILE_BINS, 2))
+    filled = np.zeros(PROFILE_BINS, bool)
+    for i in range(PROFILE_BINS):
+        sel = points[b == i][:, others]
+        if sel.shape[0] >= 3:
+            widths[i] = np.percentile(sel, 95, axis=0) - np.percentile(sel, 5, axis=0)
+            filled[i] = True
+    if filled.sum() < 2:
+        return None
+    idx = np.arange(PROFILE_BINS)
+    return np.stack([np.interp(idx, idx[filled], widths[filled, j]) for j in range(2)], axis=1)
+
+
+def _warp(u: np.ndarray, knot_u: float, knot_v: float) -> np.ndarray:
+    """The piecewise-linear map of normalised positions through ``(0,0), (knot_u, knot_v), (1,1)``,
+    extended linearly beyond both ends."""
+    return np.where(u < knot_u, u * knot_v / knot_u, knot_v + (u - knot_u) * (1.0 - knot_v) / (1.0 - knot_u))
+
+
+def fit_axis_warp(moved_source: np.ndarray, target: np.ndarray) -> tuple[int, float, float, float, float]:
+    """The one-knot warp of the longest axis of ``target``'s robust box that best aligns the
+    cross-section profiles of ``moved_source (N, 3)`` (the source after the box map) and ``target
+    (M, 3)`` [m]. The knot sits where the source's profile changes most (between 10% and 90% of the
+    length: the boundary of two parts; inside a part of constant section the knot's place would
+    not be determined by the profiles); its target position is the one of :data:`WARP_KNOTS` with the
+    least mean distance of the two profiles over the bins (the identity wins ties).
+
+    Returns ``(axis, lo [m], length [m], knot_u, knot_v)``: a point's coordinate ``x`` on ``axis`` maps
+    to ``lo + length * _warp((x - lo) / length, knot_u, knot_v)``; ``knot_u == knot_v`` (the identity)
+    when a profile cannot be taken.
+    """
+    centre, extent = _robust_box(target)
+    axis = int(np.argmax(extent))
+    lo, length = float(centre[axis] - extent[axis] / 2), float(extent[axis])
+    fs, ft = _profile(moved_source, axis, lo, length), _profile(target, axis, lo, length)
+    if fs is None or ft is None:
+        return axis, lo, length, 0.5, 0.5
+    u = (np.arange(PROFILE_BINS) + 0.5) / PROFILE_BINS
+    change = np.linalg.norm(np.diff(fs, axis=0), axis=1)  # between bins i and i + 1, at (i + 1) / BINS
+    edges = np.arange(1, PROFILE_BINS) / PROFILE_BINS
+    inner = (edges >= 0.1) & (edges <= 0.9)
+    knot_u = float(edges[inner][np.argmax(change[inner])])
+    best = (np.mean(np.linalg.norm(fs - ft, axis=1)), knot_u)
+    for knot_v in WARP_KNOTS:
+        v = _warp(u, knot_u, knot_v)
+        warped = np.stack([np.interp(v, u, ft[:, j]) for j in range(2)], axis=1)
+        cost = np.mean(np.linalg.norm(fs - warped, axis=1))
+        if cost < best[0] - 1e-12:
+            best = (cost, float(knot_v))
+    return axis, lo, length, knot_u, best[1]
+
+
+def _apply_axis_warp(points: np.ndarray, warp: tuple[int, float, float, float, float]) -> np.ndarray:
+    axis, lo, length, knot_u, knot_v = warp
+    out = np.array(points, np.float64, copy=True)
+    out[:, axis] = lo + length * _warp((out[:, axis] - lo) / length, knot_u, knot_v)
+    return out
+
+
 def _residual(src, dst, rot, scale, t, trim) -> float:
     moved = (src * scale) @ rot.T + t
     d = np.sort(np.concatenate([_nearest(moved, dst)[1], _nearest(dst, moved)[1]]))
@@ -91,6 +167,7 @@ def transfer_rigid_keypoints(
     max_points: int = 600,
     rotate: bool = False,
     refine: bool = False,
+    axis_warp: bool = False,
 ) -> RigidTransfer:
     """Move rigid keypoints from the demonstration's tool to a new tool of the family.
 
@@ -101,6 +178,9 @@ def transfer_rigid_keypoints(
       iterations: ICP iterations; trim: share of closest-point pairs kept (the closest);
       support, tolerance: keypoint neighbourhood and "on the cloud" distance, as fractions of the
         source and target diagonals; max_points: clouds are subsampled (seeded) to this size.
+      rotate, refine: the ICP refinement (off by default, see the module doc).
+      axis_warp: follow the map by the one-knot warp of the long axis (:func:`fit_axis_warp`);
+        ``scale``, ``rotation`` and ``translation`` stay those of the map before the warp.
 
     Returns:
       :class:`RigidTransfer`.
@@ -131,6 +211,10 @@ def transfer_rigid_keypoints(
     if _residual(src, dst, *box, trim) <= _residual(src, dst, rot, scale, t, trim):
         rot, scale, t = box
     moved = (src * scale) @ rot.T + t
+    positions = (kps * scale) @ rot.T + t
+    if axis_warp:
+        warp = fit_axis_warp(moved, dst)
+        moved, positions = _apply_axis_warp(moved, warp), _apply_axis_warp(positions, warp)
     _, d_fwd = _nearest(moved, dst)
     _, d_bwd = _nearest(dst, moved)
     diag_s = float(np.linalg.norm(np.ptp(src, 0)))
@@ -140,7 +224,7 @@ def transfer_rigid_keypoints(
     confidence = np.where(near.any(1), (near & on).sum(1) / np.maximum(near.sum(1), 1), 0.0)
     kept = np.sort(np.concatenate([d_fwd, d_bwd]))[: int(trim * (d_fwd.size + d_bwd.size))]
     return RigidTransfer(
-        positions=((kps * scale) @ rot.T + t).astype(np.float32),
+        positions=positions.astype(np.float32),
         confidence=confidence.astype(np.float32),
         fitness=float(np.mean(d_bwd < tol)),
         residual_m=float(np.sqrt(np.mean(kept**2))),
