@@ -18,8 +18,9 @@ a low confidence.
 With ``axis_warp`` the box map is followed by a monotonic piecewise-linear warp of the longest body
 axis (:func:`fit_axis_warp`): a tool made of parts whose lengths change independently (a scoop's
 handle and bowl, a racket's handle and head) is not a per-axis scaling of another, and one knot
-lets the two parts scale differently. The knot is where the clouds' cross-section profiles (the
-widths across the other two axes along the long one) agree best.
+lets the two parts scale differently. The knot sits where the source's cross-section profile (the
+widths across the other two axes along the long one) changes most, a part boundary; its place on
+the target is where the two profiles agree best.
 """
 
 from __future__ import annotations
