@@ -32,10 +32,16 @@ def main():
                    help="which demonstration keypoints count as hidden (KeypointEvalConfig.hidden_from)")  # fmt: skip
     p.add_argument("--yaw-views", nargs="*", type=float, default=[], metavar="DEG",
                    help="yaw views averaged in every embedding (embed_batch(yaw_views_deg=...))")  # fmt: skip
+    p.add_argument("--views", default="episode", choices=("episode", "default"),
+                   help="the cameras (KeypointEvalConfig.views)")  # fmt: skip
+    p.add_argument("--voxel", type=float, default=0.0, metavar="M",
+                   help="voxel filter edge [m] of the deformable's clouds (KeypointEvalConfig.voxel)")  # fmt: skip
     p.add_argument("--dry-run", action="store_true", help="fit and print, do not write model.json")
     a = p.parse_args()
     if any(s >= 1000 for s in a.seeds):
         raise SystemExit("calibration seeds must be development seeds (< 1000)")
+    if not a.voxel >= 0:
+        raise SystemExit(f"--voxel must be >= 0 [m] (0: no voxel filter), got {a.voxel}")
     from smdjax.dense import calibration as cal_lib
     from smdjax.dense import keypoint_eval as K
     from smdjax.dense import sim_states
@@ -44,7 +50,8 @@ def main():
     model = load_model(a.checkpoint)
     model.calibration = None
     cfg = K.KeypointEvalConfig(seeds=tuple(a.seeds), states_dir=str(sim_states.default_cache_dir()), hidden=a.hidden,
-                               hidden_from=a.hidden_from, yaw_views_deg=tuple(a.yaw_views))  # fmt: skip
+                               hidden_from=a.hidden_from, yaw_views_deg=tuple(a.yaw_views), views=a.views,
+                               voxel=a.voxel)  # fmt: skip
     res = K.evaluate_keypoints(model, cfg)
     d = {k: np.concatenate([r["deformable"][k] for r in res.values()]) for k in ("score", "cycle", "spread", "hidden")}
     ok = np.concatenate([r["deformable"]["model"] <= 0.05 * r["deformable"]["diag"] for r in res.values()])
@@ -58,6 +65,8 @@ def main():
         "hidden_rule": a.hidden,
         "hidden_from": a.hidden_from,
         "yaw_views_deg": a.yaw_views,
+        "views": a.views,
+        "voxel": a.voxel,
         "fit_keypoints": int(ok.size),
         "fit_share_correct": float(ok.mean()),
     }

@@ -19,11 +19,13 @@ import numpy as np
 
 
 def main():
+    from smdjax.dense.matching import HIDDEN_RULES
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, choices=("racket", "peanuts", "hanger", "book"))
     p.add_argument("--seeds", nargs="+", type=int, default=[500, 501])
     p.add_argument("--checkpoint", default="smdjax/dense/checkpoints/sim_gpu_offset")
-    p.add_argument("--hidden", default="offset", choices=("surface", "lowest", "offset"))
+    p.add_argument("--hidden", default="offset", choices=HIDDEN_RULES)
     p.add_argument("--hidden-from", default="mesh", choices=("cloud", "mesh"))
     a = p.parse_args()
     if any(s >= 1000 for s in a.seeds):

@@ -142,3 +142,29 @@ def ray_triangle_distances(
         hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
         out[start : start + chunk] = np.where(hit, t, np.inf).min(axis=1)
     return out
+
+
+def voxel_downsample(points: np.ndarray, size: float) -> np.ndarray:
+    """The centroid of the points in each occupied cube of edge ``size`` [m] (grid at the origin).
+
+    Makes a fused cloud's density independent of the cameras that saw it (a close, fine view
+    would otherwise put many times more points on its part of the object).
+
+    Args:
+      points: ``(N, 3)`` [m]; size: voxel edge [m], > 0.
+
+    Returns:
+      ``(M, 3)`` [m], ``M <= N``, in the order of the voxels' first points.
+    """
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if not size > 0:
+        raise ValueError(f"voxel_downsample: size must be > 0 [m], got {size}")
+    if points.shape[0] == 0:
+        return points.copy()
+    key = np.floor(points / size).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((first.size, 3))
+    np.add.at(sums, inverse, points)
+    centroids = sums / np.bincount(inverse, minlength=first.size)[:, None]
+    return centroids[np.argsort(first)]

@@ -108,13 +108,19 @@ class Episode:
     results: list = dataclasses.field(default_factory=list)  # the optimiser's results, per run
 
 
-def camera_config(config: EpisodeConfig) -> tuple:
-    """The episode's cameras: the default views plus the task's own (a tool's start may be outside the
-    default views), unless the config gives its own ``views``."""
-    cfg = dict(config.cameras)
+def task_cameras(task: str, cameras: dict | None = None) -> tuple:
+    """The cameras of an episode of ``task``: the default views plus the task's own (a tool's start
+    or the racket bag's far end may be outside the default views), unless ``cameras`` (a config of
+    :func:`smdjax.observe.cameras_from_config`) gives its own ``views``."""
+    cfg = dict(cameras or {})
     if "views" not in cfg:
-        cfg["views"] = {**observe.DEFAULT_CAMERA_CONFIG["views"], **get_task(config.task).extra_camera_views}
+        cfg["views"] = {**observe.DEFAULT_CAMERA_CONFIG["views"], **get_task(task).extra_camera_views}
     return observe.cameras_from_config(cfg)
+
+
+def camera_config(config: EpisodeConfig) -> tuple:
+    """The episode's cameras (:func:`task_cameras` of its task and camera config)."""
+    return task_cameras(config.task, config.cameras)
 
 
 def agent_config(config: EpisodeConfig) -> AgentConfig:

@@ -98,3 +98,20 @@ def test_state_bootstrap_interval_resamples_states_not_keypoints():
     assert K.state_bootstrap_interval(ok, state) == pytest.approx([0.75, 0.75])
     # deterministic for the same inputs
     assert K.state_bootstrap_interval(ok, state) == K.state_bootstrap_interval(ok, state)
+
+
+def test_eval_sees_the_episode_cameras_and_rejects_bad_options():
+    from smdjax.pipeline import EpisodeConfig, camera_config
+    from smdjax.tasks import get_task
+
+    for task in ("racket", "peanuts", "hanger"):
+        names = [c.name for c in K.eval_cameras(task, "episode")]
+        assert names == ["front", "side", *get_task(task).extra_camera_views]
+        assert names == [c.name for c in camera_config(EpisodeConfig(task=task))]
+    assert [c.name for c in K.eval_cameras("racket", "default")] == ["front", "side"]
+    with pytest.raises(ValueError, match="views must be one of"):
+        K.eval_cameras("racket", "top")
+    with pytest.raises(ValueError, match="views must be one of"):
+        K.run(tasks=("racket",), seeds=(10000,), views="top", progress=False)
+    with pytest.raises(ValueError, match="voxel must be >= 0"):
+        K.run(tasks=("racket",), seeds=(10000,), voxel=-0.01, progress=False)

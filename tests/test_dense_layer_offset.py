@@ -72,6 +72,27 @@ def test_hidden_keypoints_follow_the_predicted_other_layer():
     np.testing.assert_allclose(placed, kps + np.float32([0.1, 0.0, 0.3 + 0.02 - 0.25]), atol=1e-5)
 
 
+def test_pooled_rule_follows_the_other_layer_and_outvotes_one_wrong_offset():
+    top, kps = _two_layers(0.02)
+    src_off = np.tile(np.float32([0, 0, -0.02]), (top.shape[0], 1))
+    target = top + np.float32([0.1, 0.0, 0.3])
+    tgt_off = np.tile(np.float32([0, 0, -0.25]), (top.shape[0], 1))
+    identity, ones = np.arange(top.shape[0]), np.ones(top.shape[0])
+    expected = kps + np.float32([0.1, 0.0, 0.3 + 0.02 - 0.25])
+    pooled = M.place_hidden_by_pooled_layer_offset(top, kps, identity, ones, target, (src_off, tgt_off), 0.08)
+    np.testing.assert_allclose(pooled, expected, atol=1e-5)
+    # one target point predicts the other layer 20 cm off, under the first keypoint's anchor: the
+    # single anchor interpolates it into the keypoint, the pooled median of the neighbourhood does not
+    wrong = tgt_off.copy()
+    wrong[10] = [0.0, 0.0, -0.45]
+    pooled = M.place_hidden_by_pooled_layer_offset(top, kps, identity, ones, target, (src_off, wrong), 0.08)
+    np.testing.assert_allclose(pooled, expected, atol=1e-5)
+    single = M.place_hidden_by_layer_offset(top, kps, identity, ones, target, (src_off, wrong), 0.08)
+    assert abs(single[0, 2] - expected[0, 2]) > 0.05
+    none = M.place_hidden_by_pooled_layer_offset(top, kps[:0], identity, ones, target, (src_off, tgt_off), 0.08)
+    assert none.shape == (0, 3)
+
+
 def test_hidden_offset_rule_needs_the_head_and_runs_with_it():
     top, kps = _two_layers(0.02)
     plain = make_network(dataclasses.replace(TINY_CONFIG, canonical_frame=False))
@@ -79,8 +100,11 @@ def test_hidden_offset_rule_needs_the_head_and_runs_with_it():
         M.transfer_keypoints(plain, top, kps, top, warn=False, hidden="offset")
     with pytest.raises(ValueError, match="hidden must be one of"):
         M.transfer_keypoints(plain, top, kps, top, warn=False, hidden="below")
-    res = M.transfer_keypoints(make_network(OFFSET_NET), top, kps, top, warn=False, hidden="offset")
-    assert res.positions.shape == (3, 3) and np.all(np.isfinite(res.positions))
+    with pytest.raises(ValueError, match="hidden='offset_pooled' needs a model with a layer-offset head"):
+        M.transfer_keypoints(plain, top, kps, top, warn=False, hidden="offset_pooled")
+    for rule in ("offset", "offset_pooled"):
+        res = M.transfer_keypoints(make_network(OFFSET_NET), top, kps, top, warn=False, hidden=rule)
+        assert res.positions.shape == (3, 3) and np.all(np.isfinite(res.positions))
 
 
 def test_known_hidden_keypoints_of_a_flat_bag_take_the_offset_rule():

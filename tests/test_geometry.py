@@ -140,3 +140,14 @@ def test_numpy_twin_matches_the_jax_pose_math():
             np.testing.assert_allclose(
                 geometry_np.transform_points(fit, pts), geometry_np.transform_points(a, pts), atol=1e-9
             )
+
+
+def test_voxel_downsample_keeps_one_centroid_per_occupied_voxel():
+    from smdjax.geometry_np import voxel_downsample
+
+    pts = np.array([[0.001, 0.001, 0.0], [0.003, 0.005, 0.0], [0.051, 0.0, 0.0], [0.002, 0.003, 0.0]])
+    out = voxel_downsample(pts, 0.01)
+    np.testing.assert_allclose(out, [[0.002, 0.003, 0.0], [0.051, 0.0, 0.0]])
+    assert voxel_downsample(np.zeros((0, 3)), 0.01).shape == (0, 3)
+    with pytest.raises(ValueError, match="size must be > 0"):
+        voxel_downsample(pts, 0.0)

@@ -55,7 +55,11 @@ class KeypointEvalConfig:
     ``"mesh"``, behind the demonstration object's own surface from every task camera,
     :func:`smdjax.observe.hidden_by_surface`: the demonstration is the agent's own object);
     yaw_views_deg (yaw views averaged in every embedding, ``embed_batch(yaw_views_deg=...)``; empty:
-    one view)."""
+    one view); views (the cameras: ``"episode"``, those of an episode of the task, the default views
+    plus the task's own, :func:`smdjax.pipeline.task_cameras`, what the agent sees; or ``"default"``,
+    the two default views only, the protocol of the earlier records); voxel (edge [m]
+    of the voxel filter applied to the deformable's clouds before the dense model,
+    :func:`smdjax.geometry_np.voxel_downsample`; 0: none)."""
 
     tasks: tuple[str, ...] = sim_states.TASKS
     demo_seed: int = 0
@@ -66,9 +70,23 @@ class KeypointEvalConfig:
     hidden: str = "surface"
     hidden_from: str = "cloud"
     yaw_views_deg: tuple[float, ...] = ()
+    views: str = "episode"
+    voxel: float = 0.0
 
 
 HIDDEN_FROM = ("cloud", "mesh")
+VIEWS = ("episode", "default")
+
+
+def eval_cameras(task: str, views: str) -> tuple:
+    """The cameras of :class:`KeypointEvalConfig` ``views`` for ``task``."""
+    if views not in VIEWS:
+        raise ValueError(f"views must be one of {VIEWS}, got {views!r}")
+    if views == "default":
+        return obs_lib.default_cameras()
+    from smdjax.pipeline import task_cameras
+
+    return task_cameras(task)
 
 
 def write_eval_states(tasks, seeds, directory: Path = EVAL_STATES_DIR, cache_dir=None) -> Path:
@@ -170,18 +188,28 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
     "score", "cycle", "spread", "hidden"}, "rigid": {"registration": err, "axis_warp": err, "xyz": err, "diag": d,
     "confidence": c}, "states": n}}`` (arrays over all keypoints of all states).
     """
-    from smdjax.dense.matching import SUPPORT_FRACTION, displacement_positions, embed_batch, transfer_keypoints
+    from smdjax.dense.matching import (
+        OFFSET_RULES,
+        SUPPORT_FRACTION,
+        displacement_positions,
+        embed_batch,
+        transfer_keypoints,
+    )
     from smdjax.dense.rigid import transfer_rigid_keypoints
+    from smdjax.geometry_np import voxel_downsample
     from smdjax.tasks import get_task
 
-    cameras = obs_lib.default_cameras()
-    centres = np.asarray([c.position for c in cameras], np.float32)
+    def filtered(cloud):
+        return voxel_downsample(cloud, cfg.voxel).astype(np.float32) if cfg.voxel > 0 else cloud
+
     out = {}
     for task in cfg.tasks:
+        cameras = eval_cameras(task, cfg.views)
+        centres = np.asarray([c.position for c in cameras], np.float32)
         rng = np.random.default_rng([cfg.observation_seed, sim_states.TASKS.index(task)])
         demo = get_task(task).build({}, cfg.demo_seed)
         dq = demo.scene.initial_positions()
-        src_cloud = observe_scene(demo, dq, np.asarray(demo.rigid_initial_pose), cameras, rng)
+        src_cloud = filtered(observe_scene(demo, dq, np.asarray(demo.rigid_initial_pose), cameras, rng))
         src_tool = observe_tool(demo, cameras, rng)
         src_kp = dq[np.asarray(demo.deformable_skeleton)]
         src_hidden = None
@@ -214,10 +242,10 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
                 diag=np.full(rv.shape[0], rdiag), confidence=rt.confidence)  # fmt: skip
             for i in _state_subset(states["q"].shape[0], cfg.max_states):
                 q, pose = states["q"][i], states["rigid_pose"][i]
-                cloud = observe_scene(inst, q, pose, cameras, rng)
+                cloud = filtered(observe_scene(inst, q, pose, cameras, rng))
                 truth = truth_at(q[:n_cloth])
                 diag = float(np.linalg.norm(np.ptp(q[:n_cloth], axis=0)))
-                offsets = cfg.hidden == "offset"
+                offsets = cfg.hidden in OFFSET_RULES
                 emb = embed_batch(model, [src_cloud, cloud], camera_centres=centres, with_offsets=offsets,
                                   yaw_views_deg=cfg.yaw_views_deg)  # fmt: skip
                 emb, off = emb if offsets else (emb, None)
@@ -392,7 +420,7 @@ def format_reliability(rows: list[dict], threshold: float | None) -> str:
 
 def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000, 10001, 10002),
         max_states=None, output=None, progress=True, hidden="surface", states_dir=None,
-        hidden_from="cloud", yaw_views_deg=()) -> dict:  # fmt: skip
+        hidden_from="cloud", yaw_views_deg=(), views="episode", voxel=0.0) -> dict:  # fmt: skip
     """Entry point of ``experiments/eval_dense.py``: evaluate, print the tables, write JSON.
 
     ``states_dir``: ``None`` (the committed held-out states), ``"cache"`` (the
@@ -406,11 +434,16 @@ def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000,
         raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
     if hidden_from not in HIDDEN_FROM:
         raise ValueError(f"hidden_from must be one of {HIDDEN_FROM}, got {hidden_from!r}")
+    if views not in VIEWS:
+        raise ValueError(f"views must be one of {VIEWS}, got {views!r}")
+    if not float(voxel) >= 0:
+        raise ValueError(f"voxel must be >= 0 [m] (0: no voxel filter), got {voxel!r}")
     model = load_model(None if checkpoint in (None, "default") else checkpoint)
     if states_dir == "cache":
         states_dir = str(sim_states.default_cache_dir())
     cfg = KeypointEvalConfig(tuple(tasks), int(demo_seed), tuple(int(s) for s in seeds), states_dir, max_states, 0,
-                             hidden, hidden_from, tuple(float(a) for a in yaw_views_deg or ()))  # fmt: skip
+                             hidden, hidden_from, tuple(float(a) for a in yaw_views_deg or ()), views,
+                             float(voxel))  # fmt: skip
     results = evaluate_keypoints(model, cfg, progress)
     summ = summary(results)
     rel = reliability(results)

@@ -406,7 +406,11 @@ HIDDEN_TOL = 0.015
 #: development seeds 500-501, docs/dense.md "Results").
 LOWEST_RADIUS = 0.03
 LOWEST_DROP = 0.01
-HIDDEN_RULES = ("surface", "lowest", "offset")
+#: ``hidden="offset_pooled"``: the other-layer neighbourhood's radius as a multiple of the seen
+#: keypoints' ``support`` (chosen on the development seeds 500-501, docs/dense.md "Results").
+POOLED_SUPPORT_SCALE = 1.5
+HIDDEN_RULES = ("surface", "lowest", "offset", "offset_pooled")
+OFFSET_RULES = ("offset", "offset_pooled")
 
 
 def drop_hidden_to_lowest_surface(positions, hidden, target_points, radius=LOWEST_RADIUS, drop=LOWEST_DROP):
@@ -476,6 +480,37 @@ def place_hidden_by_layer_offset(source_points, keypoints, match_idx, match_weig
     return (placed + off).astype(np.float32)
 
 
+def place_hidden_by_pooled_layer_offset(
+    source_points, keypoints, match_idx, match_weight, target_points, offsets, support
+):
+    """Keypoints hidden in the source moved with their neighbourhood on the other layer.
+
+    Both clouds are carried to their other layer by the layer-offset head (point + offset). A hidden
+    keypoint moves by the weighted median displacement (:func:`displacement_positions`) of its
+    neighbours among the source's other-layer points, each displaced to its match's other-layer
+    point: where :func:`place_hidden_by_layer_offset` follows one anchor and one predicted target
+    offset, this pools every neighbour's match and both clouds' offsets, so one wrong match or one
+    wrong offset does not carry the keypoint.
+
+    Args:
+      source_points: ``(N, 3)`` [m]; keypoints: ``(K, 3)`` [m] (the hidden ones); match_idx,
+      match_weight: ``(N,)`` as in :func:`displacement_positions`; target_points: ``(M, 3)`` [m];
+      offsets: ``(source (N, 3), target (M, 3))`` [m] predicted layer offsets; support: [m] radius of
+      the other-layer neighbourhood.
+
+    Returns:
+      ``(K, 3)`` [m].
+    """
+    kps = np.asarray(keypoints, np.float32).reshape(-1, 3)
+    if kps.shape[0] == 0:
+        return np.zeros((0, 3), np.float32)
+    src_off, tgt_off = (np.asarray(o, np.float32) for o in offsets)
+    placed, _ = displacement_positions(
+        source_points + src_off, kps, match_idx, match_weight, target_points + tgt_off, support
+    )
+    return placed
+
+
 def transfer_keypoints(
     model: PointNet2,
     source_points,
@@ -506,13 +541,16 @@ def transfer_keypoints(
       embeddings: optional precomputed ``(source (N, D), target (M, D))`` embeddings.
       hidden: keypoints hidden in the source: ``"surface"`` (default: as placed, with the surface
         above them), ``"lowest"`` (:func:`drop_hidden_to_lowest_surface` after the placement) or
-        ``"offset"`` (:func:`place_hidden_by_layer_offset`; a model with ``layer_offset``).
-      offsets: optional precomputed ``(source (N, 3), target (M, 3))`` [m] layer offsets (``"offset"``).
+        ``"offset"`` (:func:`place_hidden_by_layer_offset`; a model with ``layer_offset``) or
+        ``"offset_pooled"`` (:func:`place_hidden_by_pooled_layer_offset`, the other-layer
+        neighbourhood :data:`POOLED_SUPPORT_SCALE` x ``support``; a model with ``layer_offset``).
+      offsets: optional precomputed ``(source (N, 3), target (M, 3))`` [m] layer offsets (either
+        offset rule).
       source_hidden: optional ``(K,)`` bool, the keypoints known to lie under another layer of the
         source's cloth, when the caller knows the source object (a demonstration's own mesh seen
         from its cameras: :func:`smdjax.observe.hidden_by_surface`). They are hidden in addition to
         those farther than :data:`HIDDEN_TOL` from every source point (which misses a flat bag's
-        bottom layer, 4 mm under the seen top), and ``hidden="offset"`` places them on the other
+        bottom layer, 4 mm under the seen top), and either offset rule places them on the other
         layer without the :func:`under_seen_layer` test (which the far ones need: they may lie
         behind an occluder instead).
       yaw_views_deg: yaw views averaged when the embeddings are computed here (:func:`embed_batch`).
@@ -524,13 +562,13 @@ def transfer_keypoints(
         raise ValueError(f"placement must be 'displacement' or 'match', got {placement!r}")
     if hidden not in HIDDEN_RULES:
         raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
-    if hidden == "offset" and not model.config.layer_offset:
-        raise ValueError("hidden='offset' needs a model with a layer-offset head (NetworkConfig.layer_offset)")
+    if hidden in OFFSET_RULES and not model.config.layer_offset:
+        raise ValueError(f"hidden={hidden!r} needs a model with a layer-offset head (NetworkConfig.layer_offset)")
     source_points = np.asarray(source_points, np.float32)
     target_points = np.asarray(target_points, np.float32)
     kps = np.asarray(source_keypoints, np.float32).reshape(-1, 3)
     clouds = [source_points, target_points]
-    need_offsets = hidden == "offset" and offsets is None
+    need_offsets = hidden in OFFSET_RULES and offsets is None
     if embeddings is None and need_offsets:
         (src_emb, tgt_emb), offsets = embed_batch(
             model, clouds, camera_centres=camera_centres, with_offsets=True, yaw_views_deg=yaw_views_deg
@@ -553,7 +591,7 @@ def transfer_keypoints(
     if known.shape[0] != kps.shape[0]:
         raise ValueError(f"source_hidden has {known.shape[0]} entries for {kps.shape[0]} keypoints")
     hidden = far | known
-    if placement == "displacement" or hidden_rule == "offset":
+    if placement == "displacement" or hidden_rule in OFFSET_RULES:
         all_idx, all_score = match(src_emb, target_points, tgt_emb)
     if placement == "match":
         positions, spread = target_points[idx], np.zeros(kps.shape[0], np.float32)
@@ -563,13 +601,25 @@ def transfer_keypoints(
         )
     if hidden_rule == "lowest":
         positions = drop_hidden_to_lowest_surface(positions, hidden, target_points)
-    if hidden_rule == "offset" and hidden.any():
+    if hidden_rule in OFFSET_RULES and hidden.any():
         # known ones lie under a layer; far ones may lie behind an occluder instead
         under = np.flatnonzero(known | (far & under_seen_layer(source_points, kps, offsets[0])))
         positions = np.array(positions, np.float32, copy=True)
-        positions[under] = place_hidden_by_layer_offset(
-            source_points, kps[under], all_idx, np.clip(all_score, 0.0, 1.0), target_points, offsets, support * diag
-        )
+        weight = np.clip(all_score, 0.0, 1.0)
+        if hidden_rule == "offset":
+            positions[under] = place_hidden_by_layer_offset(
+                source_points, kps[under], all_idx, weight, target_points, offsets, support * diag
+            )
+        else:
+            positions[under] = place_hidden_by_pooled_layer_offset(
+                source_points,
+                kps[under],
+                all_idx,
+                weight,
+                target_points,
+                offsets,
+                POOLED_SUPPORT_SCALE * support * diag,
+            )
     return _finish(model, positions, idx, score, cycle, spread, hidden, diag, threshold, cycle_tol, warn, "transfer")
 
 
