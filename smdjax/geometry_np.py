@@ -168,3 +168,30 @@ def voxel_downsample(points: np.ndarray, size: float) -> np.ndarray:
     np.add.at(sums, inverse, points)
     centroids = sums / np.bincount(inverse, minlength=first.size)[:, None]
     return centroids[np.argsort(first)]
+
+
+def voxel_representatives(points: np.ndarray, size: float) -> np.ndarray:
+    """Indices of one point per occupied cube of edge ``size`` [m], the one nearest its cube's
+    centroid (a voxel filter that keeps real, labelled points; :func:`voxel_downsample` returns the
+    centroids themselves).
+
+    Args:
+      points: ``(N, 3)`` [m]; size: voxel edge [m], > 0.
+
+    Returns:
+      ``(M,)`` int indices into ``points``, increasing.
+    """
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if not size > 0:
+        raise ValueError(f"voxel_representatives: size must be > 0 [m], got {size}")
+    if points.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    key = np.floor(points / size).astype(np.int64)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((counts.size, 3))
+    np.add.at(sums, inverse, points)
+    dist = np.linalg.norm(points - (sums / counts[:, None])[inverse], axis=1)
+    order = np.lexsort((dist, inverse))  # by voxel, nearest first
+    first = order[np.r_[True, inverse[order][1:] != inverse[order][:-1]]]
+    return np.sort(first)

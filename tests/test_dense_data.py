@@ -101,6 +101,30 @@ def test_task_level_states_lie_on_the_table_and_use_task_cameras():
         assert np.median(np.linalg.norm(s["points"][m] - s["true_points"][m], axis=-1)) < 0.01
 
 
+def test_episode_views_and_voxel_filter_of_task_family_states():
+    from smdjax.geometry_np import voxel_representatives
+
+    base = dict(families=("racket", "book"), train_objects=1, novel_objects=0, num_points=4096, train_level="task")
+    plain = data.DataConfig(**base)
+    episode = data.DataConfig(**base, task_views="episode", voxel=0.015)
+    assert plain.viewpoint_rows() == 2 and episode.viewpoint_rows() == 3  # the racket task's own `tool` view
+    assert [c.name for c in data.task_cameras(None, 0.0, "racket", "episode")] == ["front", "side", "tool"]
+    assert [c.name for c in data.task_cameras(None, 0.0, "book", "episode")] == ["front", "side"]
+    (_, _, _, mesh, inst), (_, _, _, book, book_inst) = data._object_list(episode)
+    a = data.sample_task_state(mesh, inst, np.random.default_rng(0), plain, "task", test=True)
+    b = data.sample_task_state(mesh, inst, np.random.default_rng(0), episode, "task", test=True)
+    c = data.sample_task_state(book, book_inst, np.random.default_rng(0), episode, "task", test=True)
+    assert a["viewpoints"].shape == (2, 3) and b["viewpoints"].shape == c["viewpoints"].shape == (3, 3)
+    np.testing.assert_allclose(c["viewpoints"][2], c["viewpoints"][1])  # padded by the last centre
+    pb = b["points"][b["mask"]]
+    assert a["points"][a["mask"]][:, 0].max() < 0.72 < pb[:, 0].max()  # the `tool` view sees the far end
+    assert voxel_representatives(pb, 0.015).size == pb.shape[0]  # one point per 1.5 cm voxel
+    with pytest.raises(ValueError, match="data.task_views must be one of"):
+        data.DataConfig(task_views="all")
+    with pytest.raises(ValueError, match="data.voxel must be >= 0"):
+        data.DataConfig(voxel=-1.0)
+
+
 def test_skeleton_labels_follow_the_family_coordinates_not_the_snapped_vertices():
     """Two bags meshed at different resolutions snap their k-th skeleton vertex to different template
     coordinates; with the family's coordinates the labelled k-th point is the same point of both."""

@@ -151,3 +151,7 @@ def test_voxel_downsample_keeps_one_centroid_per_occupied_voxel():
     assert voxel_downsample(np.zeros((0, 3)), 0.01).shape == (0, 3)
     with pytest.raises(ValueError, match="size must be > 0"):
         voxel_downsample(pts, 0.0)
+    from smdjax.geometry_np import voxel_representatives
+
+    np.testing.assert_array_equal(voxel_representatives(pts, 0.01), [2, 3])  # point 3 is its voxel's centroid
+    assert voxel_representatives(np.zeros((0, 3)), 0.01).size == 0

@@ -47,6 +47,7 @@ import numpy as np
 from tqdm import tqdm
 
 from smdjax import observe as obs_lib
+from smdjax.geometry_np import voxel_representatives
 from smdjax.scenes import backpack as backpack_lib
 from smdjax.scenes import shirt as shirt_lib
 from smdjax.scenes.cloth import ClothMesh, make_pocket
@@ -70,6 +71,8 @@ SKELETON_VISIBLE_TOL = 0.02
 SKELETON_TEMPLATE_TOL = 0.08
 # Bag family sizes [m] (length from the closed end to the opening, width across).
 BAG_RANGES = {"length": (0.55, 0.80), "width": (0.25, 0.38)}
+# DataConfig.task_views: the cameras of task and simulated states.
+TASK_VIEWS = ("default", "episode")
 
 
 class CacheError(RuntimeError):
@@ -110,6 +113,12 @@ class DataConfig:
         split (0: procedural states only), for the training seeds below ``sim_seeds``.
       sim_seeds: task seeds ``0..sim_seeds-1`` have simulated states (missing ones raise
         :class:`CacheError` naming the command that simulates them).
+      task_views: the cameras of ``task`` states and simulated states: ``"default"`` (the two
+        default views) or ``"episode"`` (those of an episode of the family's task, the default views
+        plus the task's own: :func:`smdjax.pipeline.task_cameras`, what the agent sees).
+      voxel: edge [m] of a voxel filter of every observed cloud before the ``num_points`` subsample
+        (one point per occupied voxel, the one nearest its centroid:
+        :func:`smdjax.geometry_np.voxel_representatives`; 0: none).
     """
 
     families: tuple[str, ...] = FAMILIES
@@ -135,6 +144,22 @@ class DataConfig:
     occluder_prob: float = 0.5
     sim_views: int = 0
     sim_seeds: int = 3
+    task_views: str = "default"
+    voxel: float = 0.0
+
+    def __post_init__(self):
+        if self.task_views not in TASK_VIEWS:
+            raise ValueError(f"data.task_views must be one of {TASK_VIEWS}, got {self.task_views!r}")
+        if not self.voxel >= 0:
+            raise ValueError(f"data.voxel must be >= 0 [m] (0: no voxel filter), got {self.voxel!r}")
+
+    def viewpoint_rows(self) -> int:
+        """Rows of every sample's ``viewpoints``: the most cameras any of its observations uses."""
+        rows = self.views
+        if self.task_views == "episode":
+            tasks = [f for f in self.families if f in TASK_FAMILIES]
+            rows = max([rows, *(len(task_cameras(None, 0.0, f, "episode")) for f in tasks)])
+        return max(rows, len(obs_lib.default_cameras()))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -396,9 +421,17 @@ def task_placement(rng: np.random.Generator, yaw_range_deg: float) -> tuple[np.n
     return rot, offset
 
 
-def task_cameras(rng: np.random.Generator | None, jitter: float) -> list:
-    """The task cameras (:func:`smdjax.observe.default_cameras`), positions jittered by ``jitter`` [m]."""
-    cams = list(obs_lib.default_cameras())
+def task_cameras(rng: np.random.Generator | None, jitter: float, family: str | None = None,
+                 views: str = "default") -> list:  # fmt: skip
+    """The task cameras, positions jittered by ``jitter`` [m]: :func:`smdjax.observe.default_cameras`,
+    or with ``views="episode"`` and a task ``family`` those of an episode of that task
+    (:func:`smdjax.pipeline.task_cameras`)."""
+    if views == "episode" and family in TASK_FAMILIES:
+        from smdjax.pipeline import task_cameras as episode_cameras
+
+        cams = list(episode_cameras(family))
+    else:
+        cams = list(obs_lib.default_cameras())
     if rng is None or jitter <= 0:
         return cams
     return [
@@ -481,6 +514,10 @@ def observe_state(
         cameras = random_cameras(vertices, rng, config, top_down)
     ob = obs_lib.observe(cameras, scene, rng)
     ob = ob.select(ob.mesh_index == 0)
+    if config.voxel > 0:
+        keep = np.zeros(ob.num_points, bool)
+        keep[voxel_representatives(ob.points, config.voxel)] = True
+        ob = ob.select(keep)
     n = config.num_points
     count = ob.num_points
     idx = rng.permutation(count)[:n]
@@ -514,7 +551,11 @@ def observe_state(
     out["skeleton_index"] = skel
     out["skeleton_valid"] = valid
     out["diag"] = np.float32(np.linalg.norm(np.ptp(vertices, axis=0)))
-    out["viewpoints"] = np.asarray([c.position for c in cameras], np.float32)
+    centres = np.asarray([c.position for c in cameras], np.float32)
+    rows = config.viewpoint_rows()
+    # a fixed row count stacks samples of families with different camera counts; the repeated last
+    # centre counts twice in the mean view direction of a normal-feature network
+    out["viewpoints"] = np.concatenate([centres, np.repeat(centres[-1:], max(rows - len(cameras), 0), 0)])
     return out
 
 
@@ -641,7 +682,7 @@ def sample_state(mesh: ClothMesh, rng: np.random.Generator, config: DataConfig, 
     rot, offset = task_placement(rng, config.task_yaw_range_deg)
     verts = deform_task(mesh, rng) @ rot.T + offset
     occluders = (random_occluder(verts, rng),) if rng.random() < config.occluder_prob else ()
-    cams = task_cameras(None if test else rng, config.camera_jitter)
+    cams = task_cameras(None if test else rng, config.camera_jitter, mesh.family, config.task_views)
     return observe_state(mesh, verts, rng, config, top_down=False, cameras=cams, occluders=occluders)
 
 
@@ -675,7 +716,7 @@ def observe_sim_state(mesh, instance, particle_q, rigid_pose, rng, config: DataC
     occluders = _scene_occluders(instance, particle_q, rigid_pose)
     if rng.random() < 0.5 * config.occluder_prob:
         occluders = (*occluders, random_occluder(verts, rng))
-    cams = task_cameras(None if test else rng, config.camera_jitter)
+    cams = task_cameras(None if test else rng, config.camera_jitter, mesh.family, config.task_views)
     return observe_state(mesh, verts, rng, config, top_down=False, cameras=cams, occluders=occluders)
 
 
