@@ -153,6 +153,7 @@ class DataConfig:
         if not self.voxel >= 0:
             raise ValueError(f"data.voxel must be >= 0 [m] (0: no voxel filter), got {self.voxel!r}")
 
+    @functools.cache  # noqa: B019 - a frozen, hashable config; asked once per sample
     def viewpoint_rows(self) -> int:
         """Rows of every sample's ``viewpoints``: the most cameras any of its observations uses."""
         rows = self.views

@@ -501,14 +501,11 @@ def place_hidden_by_pooled_layer_offset(
     Returns:
       ``(K, 3)`` [m].
     """
-    kps = np.asarray(keypoints, np.float32).reshape(-1, 3)
-    if kps.shape[0] == 0:
-        return np.zeros((0, 3), np.float32)
     src_off, tgt_off = (np.asarray(o, np.float32) for o in offsets)
-    placed, _ = displacement_positions(
+    kps = np.asarray(keypoints, np.float32).reshape(-1, 3)  # none: (0, 3)
+    return displacement_positions(
         source_points + src_off, kps, match_idx, match_weight, target_points + tgt_off, support
-    )
-    return placed
+    )[0]
 
 
 def transfer_keypoints(
