@@ -80,7 +80,7 @@ def main():
     from smdjax.dense.checkpoint import with_config
     from smdjax.dense.evaluate import embed_speed
 
-    model = load_model() if args.checkpoint == "default" else load_model(args.checkpoint)
+    model = load_model(args.checkpoint)
     out = {"device": str(jax.devices()[0]), "embed": {}, "train": []}
     for sampler in ("fps", "blocked"):
         m = with_config(model, dataclasses.replace(model.config, sampler=sampler))

@@ -57,7 +57,7 @@ def main():
     args = p.parse_args()
     from smdjax.dense import KeypointTracker, load_model
 
-    model = load_model() if args.checkpoint == "default" else load_model(args.checkpoint)
+    model = load_model(args.checkpoint)
     roll = dict(np.load(args.rollout))
     ref_roll = dict(np.load(args.transfer)) if args.transfer else roll
     sk = roll["skeleton"]

@@ -1,11 +1,14 @@
 """experiments/eval_dense.py in a reduced form: the committed held-out states, the table, the last
 line, and the committed checkpoint against the xyz baseline on held-out racket bags."""
 
+import json
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
 from smdjax.dense import keypoint_eval as K
 
@@ -113,5 +116,46 @@ def test_eval_sees_the_episode_cameras_and_rejects_bad_options():
         K.eval_cameras("racket", "top")
     with pytest.raises(ValueError, match="views must be one of"):
         K.run(tasks=("racket",), seeds=(10000,), views="top", progress=False)
-    with pytest.raises(ValueError, match="voxel must be >= 0"):
+    with pytest.raises(ValueError, match="voxel must be 'auto' or an edge >= 0"):
         K.run(tasks=("racket",), seeds=(10000,), voxel=-0.01, progress=False)
+    with pytest.raises(ValueError, match="hidden must be 'auto' or one of"):
+        K.run(tasks=("racket",), seeds=(10000,), hidden="nearest", progress=False)
+
+
+def test_auto_options_come_from_the_checkpoints_calibration(tmp_path):
+    from smdjax.dense import checkpoint
+
+    best = checkpoint.read_metadata(checkpoint.resolve_checkpoint(K.BEST_CHECKPOINT))["metadata"]["calibration"]
+    auto = dict(hidden="auto", hidden_from="auto", yaw_views_deg="auto", voxel="auto")
+    got = K.resolve_auto_options(K.BEST_CHECKPOINT, **auto)
+    assert got == {"hidden": best["hidden_rule"], "hidden_from": best["hidden_from"],
+                   "yaw_views_deg": best["yaw_views_deg"], "voxel": best["voxel"]}  # fmt: skip
+    # given values pass through; a checkpoint without a calibration record falls back to the agent's rule
+    assert K.resolve_auto_options(K.BEST_CHECKPOINT, hidden="surface", voxel="auto")["hidden"] == "surface"
+    # the command's defaults are the function's
+    conf = OmegaConf.load(Path(__file__).parents[1] / "experiments/conf/dense/eval.yaml")
+    assert conf["checkpoint"] == K.BEST_CHECKPOINT
+    assert all(conf[k] == "auto" for k in auto)
+    plain = tmp_path / "plain"
+    shutil.copytree(checkpoint.DEFAULT_CHECKPOINT, plain)
+    meta = json.loads((plain / checkpoint.META_FILE).read_text())
+    meta["metadata"].pop("calibration", None)
+    (plain / checkpoint.META_FILE).write_text(json.dumps(meta))
+    assert K.resolve_auto_options(plain, **auto) == {"hidden": "surface", "hidden_from": "cloud",
+                                                     "yaw_views_deg": (), "voxel": 0.0}  # fmt: skip
+    with pytest.raises(ValueError, match="cannot be 'auto'"):
+        K.resolve_auto_options(plain, views="auto")
+
+
+def test_checkpoints_resolve_by_folder_or_packaged_name(tmp_path):
+    from smdjax.dense import checkpoint
+
+    assert checkpoint.resolve_checkpoint(None) == checkpoint.DEFAULT_CHECKPOINT
+    assert checkpoint.resolve_checkpoint("default") == checkpoint.DEFAULT_CHECKPOINT
+    assert {"default", K.BEST_CHECKPOINT} <= set(checkpoint.packaged_checkpoints())
+    assert checkpoint.resolve_checkpoint(K.BEST_CHECKPOINT) == checkpoint.PACKAGED_CHECKPOINTS / K.BEST_CHECKPOINT
+    assert checkpoint.resolve_checkpoint(tmp_path) == tmp_path
+    with pytest.raises(checkpoint.CheckpointError, match="packaged: .*" + K.BEST_CHECKPOINT):
+        checkpoint.resolve_checkpoint("sim_gpu_offset1000")
+    with pytest.raises(checkpoint.CheckpointError, match="packaged"):
+        K.run(checkpoint="sim_gpu_offset1000", tasks=("racket",), seeds=(10000,), progress=False)

@@ -31,8 +31,9 @@ from smdjax.dense.network import NetworkConfig, PointNet2, make_network
 FORMAT_VERSION = "smdjax.dense.checkpoint/1"
 PARAMS_FILE = "params.npz"
 META_FILE = "model.json"
-# The checkpoint that load_model() uses by default (committed with the package).
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "default"
+# The checkpoints committed with the package (one folder each), and the one load_model() uses by default.
+PACKAGED_CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+DEFAULT_CHECKPOINT = PACKAGED_CHECKPOINTS / "default"
 
 
 class CheckpointError(RuntimeError):
@@ -101,14 +102,40 @@ def read_metadata(path: str | Path) -> dict:
     return meta
 
 
+def packaged_checkpoints() -> tuple[str, ...]:
+    """Names of the checkpoints committed with the package (folders of :data:`PACKAGED_CHECKPOINTS`)."""
+    return tuple(sorted(p.name for p in PACKAGED_CHECKPOINTS.iterdir() if (p / META_FILE).is_file()))
+
+
+def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
+    """The folder of ``checkpoint``: ``None`` or ``"default"`` (:data:`DEFAULT_CHECKPOINT`), an existing
+    folder, or the name of a packaged checkpoint (:func:`packaged_checkpoints`, e.g. ``"sim_gpu_offset48"``).
+
+    Raises:
+      CheckpointError: none of these, naming the packaged checkpoints.
+    """
+    if checkpoint is None or str(checkpoint) == "default":
+        return DEFAULT_CHECKPOINT
+    path = Path(checkpoint)
+    if path.is_dir():
+        return path
+    if path.name == str(checkpoint) and (PACKAGED_CHECKPOINTS / path.name).is_dir():
+        return PACKAGED_CHECKPOINTS / path.name
+    raise CheckpointError(
+        f"dense checkpoint {checkpoint}: folder does not exist and no packaged checkpoint has that name"
+        f" (packaged: {', '.join(packaged_checkpoints())})"
+    )
+
+
 def load_model(path: str | Path | None = None) -> PointNet2:
-    """Load a checkpoint folder (default: the committed one) into a :class:`PointNet2`.
+    """Load a checkpoint (``path``: see :func:`resolve_checkpoint`; default: the committed one) into a
+    :class:`PointNet2`.
 
     Raises:
       CheckpointError: missing folder or files, invalid JSON, checksum mismatch, missing, extra or
         misshapen arrays.
     """
-    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    path = resolve_checkpoint(path)
     meta = read_metadata(path)
     params_path = path / PARAMS_FILE
     if not params_path.is_file():

@@ -209,7 +209,7 @@ def evaluate_run(
     ``None``: skipped), on the test splits of the run's data config. Writes ``output`` (JSON and
     a ``.md`` table) when given and returns the results.
     """
-    from smdjax.dense.checkpoint import DEFAULT_CHECKPOINT, load_model, read_metadata
+    from smdjax.dense.checkpoint import load_model, read_metadata, resolve_checkpoint
     from smdjax.dense.data import DataConfig, load_dataset
 
     run_dir = Path(run_dir)
@@ -217,7 +217,7 @@ def evaluate_run(
     present = {s: p for s, p in stage_models.items() if (p / "model.json").is_file()}
     ckpt_path = None
     if checkpoint is not None:
-        ckpt_path = DEFAULT_CHECKPOINT if str(checkpoint) == "default" else Path(checkpoint)
+        ckpt_path = resolve_checkpoint(checkpoint)
     meta_source = present.get("finetune") or next(iter(present.values()), None) or ckpt_path
     if meta_source is None:
         raise FileNotFoundError(f"no trained models under {run_dir} and no checkpoint given")

@@ -418,27 +418,63 @@ def format_reliability(rows: list[dict], threshold: float | None) -> str:
     return "\n".join(lines)
 
 
-def run(checkpoint="default", tasks=sim_states.TASKS, demo_seed=0, seeds=(10000, 10001, 10002),
-        max_states=None, output=None, progress=True, hidden="surface", states_dir=None,
-        hidden_from="cloud", yaw_views_deg=(), views="episode", voxel=0.0) -> dict:  # fmt: skip
+#: The packaged checkpoint :func:`run` evaluates by default (the best measured; the episodes' tracker loads
+#: ``"default"``, :data:`smdjax.dense.checkpoint.DEFAULT_CHECKPOINT`).
+BEST_CHECKPOINT = "sim_gpu_offset48"
+
+#: Options of :func:`run` that ``"auto"`` takes from the checkpoint's calibration record (the configuration
+#: its confidence was fitted in, :mod:`smdjax.dense.calibration`): option -> (key of the record, value when
+#: the record has none: the agent's own configuration).
+AUTO_OPTIONS = {"hidden": ("hidden_rule", "surface"), "hidden_from": ("hidden_from", "cloud"),
+                "yaw_views_deg": ("yaw_views_deg", ()), "voxel": ("voxel", 0.0)}  # fmt: skip
+
+
+def resolve_auto_options(checkpoint, **options) -> dict:
+    """``options`` (keys of :data:`AUTO_OPTIONS`) with each ``"auto"`` replaced by the value recorded in
+    the calibration of ``checkpoint`` (:func:`smdjax.dense.checkpoint.resolve_checkpoint`), or by the
+    fallback of :data:`AUTO_OPTIONS` where the checkpoint has no calibration or the record lacks it."""
+    from smdjax.dense.checkpoint import read_metadata, resolve_checkpoint
+
+    unknown = sorted(set(options) - set(AUTO_OPTIONS))
+    if unknown:
+        raise ValueError(f"options {unknown} cannot be 'auto' (only {sorted(AUTO_OPTIONS)})")
+    record = read_metadata(resolve_checkpoint(checkpoint))["metadata"].get("calibration") or {}
+    resolved = {}
+    for option, value in options.items():
+        key, fallback = AUTO_OPTIONS[option]
+        resolved[option] = (fallback if record.get(key) is None else record[key]) if value == "auto" else value
+    return resolved
+
+
+def run(checkpoint=BEST_CHECKPOINT, tasks=sim_states.TASKS, demo_seed=0, seeds=(10000, 10001, 10002),
+        max_states=None, output=None, progress=True, hidden="auto", states_dir=None,
+        hidden_from="auto", yaw_views_deg="auto", views="episode", voxel="auto") -> dict:  # fmt: skip
     """Entry point of ``experiments/eval_dense.py``: evaluate, print the tables, write JSON.
 
-    ``states_dir``: ``None`` (the committed held-out states), ``"cache"`` (the
-    :mod:`smdjax.dense.sim_states` cache, simulating what is missing: development seeds) or a folder.
-    The last printed line is :func:`worst_family_line`.
+    ``checkpoint``: a folder or a packaged checkpoint's name (``"default"``: the one the episodes load).
+    ``hidden``, ``hidden_from``, ``yaw_views_deg``, ``voxel``: ``"auto"`` takes the configuration the
+    checkpoint's confidence was calibrated in (:func:`resolve_auto_options`). ``states_dir``: ``None``
+    (the committed held-out states), ``"cache"`` (the :mod:`smdjax.dense.sim_states` cache, simulating
+    what is missing: development seeds) or a folder. The last printed line is :func:`worst_family_line`.
     """
     from smdjax.dense.checkpoint import load_model
     from smdjax.dense.matching import HIDDEN_RULES
 
+    given = dict(hidden=hidden, hidden_from=hidden_from, yaw_views_deg=yaw_views_deg, voxel=voxel)
+    options = resolve_auto_options(checkpoint, **given)
+    if "auto" in given.values():
+        print(f"checkpoint {checkpoint}; from its calibration record: "
+              + ", ".join(f"{k}={options[k]}" for k, v in given.items() if v == "auto"))  # fmt: skip
+    hidden, hidden_from, yaw_views_deg, voxel = (options[k] for k in given)
     if hidden not in HIDDEN_RULES:
-        raise ValueError(f"hidden must be one of {HIDDEN_RULES}, got {hidden!r}")
+        raise ValueError(f"hidden must be 'auto' or one of {HIDDEN_RULES}, got {hidden!r}")
     if hidden_from not in HIDDEN_FROM:
-        raise ValueError(f"hidden_from must be one of {HIDDEN_FROM}, got {hidden_from!r}")
+        raise ValueError(f"hidden_from must be 'auto' or one of {HIDDEN_FROM}, got {hidden_from!r}")
     if views not in VIEWS:
         raise ValueError(f"views must be one of {VIEWS}, got {views!r}")
-    if not float(voxel) >= 0:
-        raise ValueError(f"voxel must be >= 0 [m] (0: no voxel filter), got {voxel!r}")
-    model = load_model(None if checkpoint in (None, "default") else checkpoint)
+    if not isinstance(voxel, (int, float)) or not voxel >= 0:
+        raise ValueError(f"voxel must be 'auto' or an edge >= 0 [m] (0: no voxel filter), got {voxel!r}")
+    model = load_model(checkpoint)
     if states_dir == "cache":
         states_dir = str(sim_states.default_cache_dir())
     cfg = KeypointEvalConfig(tuple(tasks), int(demo_seed), tuple(int(s) for s in seeds), states_dir, max_states, 0,
