@@ -33,6 +33,7 @@ CAL_ARGS=${CAL_ARGS:-}      # more dense_calibrate.py arguments, e.g. "--hidden-
 EVAL_ARGS=${EVAL_ARGS:-}    # more eval_dense.py overrides, the same configuration: "hidden_from=mesh yaw_views_deg=[-10,0,10]"
 SIM_CARRY=${SIM_CARRY:-.gpu-sim}
 SKIP_HELDOUT=${SKIP_HELDOUT:-0}  # 1: no held-out evaluation on the device (run it on the CPU instead)
+SKIP_CAL=${SKIP_CAL:-0}          # 1: no calibration on the device either (experiments/dense_calibrate.py on the CPU)
 . docs/gpu_runs/gpu_setup.sh   # the wheels and the package, once per machine; $OUT/machine.txt
 mkdir -p /tmp/dj/logs
 if [ ! -f /tmp/dj/started ]; then
@@ -49,7 +50,7 @@ python experiments/dense_gpu_job.py --config $CONFIG --out /tmp/dj/job --workdir
 echo "job rc=\$? at \$(( \$(date +%s) - t0 )) s" >> /tmp/dj/logs/times.txt
 for v in \$(echo $VARIANTS | tr , ' '); do
   h=$HIDDEN; if [ \$h = auto ]; then if [ \$v = offset ]; then h=offset; else h=surface; fi; fi
-  (python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS --hidden \$h $CAL_ARGS \
+  ([ "$SKIP_CAL" = 1 ] || python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS --hidden \$h $CAL_ARGS \
      > /tmp/dj/logs/calibrate_\$v.log 2>&1
    [ "$SKIP_HELDOUT" = 1 ] || python experiments/eval_dense.py checkpoint=/tmp/dj/run/\$v/finetune/model output=/tmp/dj/job/heldout_\$v.json progress=false hidden=\$h $EVAL_ARGS \
      > /tmp/dj/logs/heldout_\$v.log 2>&1
