@@ -14,7 +14,11 @@
 # fine-tuned one with its calibration). SIM_SEEDS must match the config's train.data.sim_seeds (JOB_ARGS="--set
 # data.sim_seeds=12 ..." changes it: dense_gpu_job.py's overrides). States simulated beforehand (on another machine,
 # `python -m smdjax.dense.sim_states`) travel in the folder SIM_CARRY (carried; its <config key>/<task>-<seed>.npz
-# are copied into the cache first), so only the missing ones are simulated here.
+# are copied into the cache first), so only the missing ones are simulated here. A call carries 64 MiB at most
+# (the tree included): with many states, copy them in a call of their own first (carry [.gpu-sim]:
+# mkdir -p ~/.cache/smdjax/dense/sim_states && cp -r .gpu-sim/. ~/.cache/smdjax/dense/sim_states/), then run this
+# with SIM_CARRY=/nonexistent; when every state was copied, SIM_SEEDS=0 skips the per-seed cache checks (one
+# process a seed, ~35 s for 200; the job still reads data.sim_seeds from JOB_ARGS).
 # Ran on 2026-12-21 in an earlier form (SIM_SEEDS=3, both variants, no calibration step; docs/gpu_runs/dense_sim_gpu_2026-12-21/)
 # and twice on 2026-12-22 in this form (docs/gpu_runs/dense_sim_gpu_2026-12-22_{xyz,offset}/).
 # and, continuing a shipped model (--init-from), on 2026-12-23 and 2026-12-24 (dense_sim_gpu_2026-12-23_offset12/,
