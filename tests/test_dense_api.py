@@ -44,7 +44,7 @@ def eval_set():
 # "Results"), shipped beside the default; the last two with the layer-offset head, the third fine-tuned further.
 @pytest.mark.parametrize("name", ["default", "sim_gpu_xyz", "sim_gpu_offset", "sim_gpu_offset48"])
 def test_shipped_checkpoint_beats_xyz_baseline(name, model, eval_set):
-    shipped = model if name == "default" else dense.load_model(checkpoint.DEFAULT_CHECKPOINT.parent / name)
+    shipped = model if name == "default" else dense.load_model(name)
     r = evaluate.evaluate_methods({"xyz": "xyz", "model": shipped}, eval_set, progress=False)
     assert r["model"]["seen"]["points"] > 300 and r["model"]["novel"]["points"] > 300
     for split in ("seen", "novel"):

@@ -125,7 +125,7 @@ def test_eval_sees_the_episode_cameras_and_rejects_bad_options():
 def test_auto_options_come_from_the_checkpoints_calibration(tmp_path):
     from smdjax.dense import checkpoint
 
-    best = checkpoint.read_metadata(checkpoint.resolve_checkpoint(K.BEST_CHECKPOINT))["metadata"]["calibration"]
+    best = checkpoint.read_metadata(K.BEST_CHECKPOINT)["metadata"]["calibration"]
     auto = dict(hidden="auto", hidden_from="auto", yaw_views_deg="auto", voxel="auto")
     got = K.resolve_auto_options(K.BEST_CHECKPOINT, **auto)
     assert got == {"hidden": best["hidden_rule"], "hidden_from": best["hidden_from"],

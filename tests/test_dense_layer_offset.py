@@ -153,10 +153,9 @@ def test_offset_loss_enters_the_3d_stage_and_needs_labels():
 def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule(name, rule, views):
     from smdjax.dense import checkpoint
 
-    path = checkpoint.DEFAULT_CHECKPOINT.parent / name
-    model = checkpoint.load_model(path)
+    model = checkpoint.load_model(name)
     assert model.config.layer_offset
-    cal = checkpoint.read_metadata(path)["metadata"]["calibration"]
+    cal = checkpoint.read_metadata(name)["metadata"]["calibration"]
     assert cal["hidden_rule"] == rule and cal["hidden_from"] == "mesh" and cal["yaw_views_deg"] == [-10, 0, 10]
     assert cal.get("views") == views  # recorded since the calibration has a views option
     cloud = np.random.default_rng(0).uniform(-0.2, 0.2, size=(300, 3)).astype(np.float32)

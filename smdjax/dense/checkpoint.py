@@ -85,9 +85,10 @@ def save_model(path: str | Path, model: PointNet2, metadata: dict | None = None)
     return path
 
 
-def read_metadata(path: str | Path) -> dict:
-    """The parsed ``model.json`` of a checkpoint folder (raises :class:`CheckpointError`)."""
-    path = Path(path)
+def read_metadata(path: str | Path | None) -> dict:
+    """The parsed ``model.json`` of a checkpoint (``path``: see :func:`resolve_checkpoint`; raises
+    :class:`CheckpointError`)."""
+    path = resolve_checkpoint(path)
     meta_path = path / META_FILE
     if not path.is_dir():
         raise CheckpointError(f"dense checkpoint {path}: folder does not exist")
@@ -191,8 +192,8 @@ def load_model(path: str | Path | None = None) -> PointNet2:
 
 def update_metadata(path: str | Path, **entries) -> None:
     """Set ``entries`` in the ``metadata`` of a checkpoint's ``model.json`` (parameters untouched,
-    so the checksum still holds); used to store a fitted calibration."""
-    path = Path(path)
+    so the checksum still holds); used to store a fitted calibration. ``path``: see :func:`resolve_checkpoint`."""
+    path = resolve_checkpoint(path)
     meta = read_metadata(path)
     meta["metadata"] = {**meta.get("metadata", {}), **entries}
     (path / META_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True))

@@ -431,14 +431,14 @@ AUTO_OPTIONS = {"hidden": ("hidden_rule", "surface"), "hidden_from": ("hidden_fr
 
 def resolve_auto_options(checkpoint, **options) -> dict:
     """``options`` (keys of :data:`AUTO_OPTIONS`) with each ``"auto"`` replaced by the value recorded in
-    the calibration of ``checkpoint`` (:func:`smdjax.dense.checkpoint.resolve_checkpoint`), or by the
+    the calibration of ``checkpoint`` (a folder or name, :func:`smdjax.dense.checkpoint.resolve_checkpoint`), or by the
     fallback of :data:`AUTO_OPTIONS` where the checkpoint has no calibration or the record lacks it."""
-    from smdjax.dense.checkpoint import read_metadata, resolve_checkpoint
+    from smdjax.dense.checkpoint import read_metadata
 
     unknown = sorted(set(options) - set(AUTO_OPTIONS))
     if unknown:
         raise ValueError(f"options {unknown} cannot be 'auto' (only {sorted(AUTO_OPTIONS)})")
-    record = read_metadata(resolve_checkpoint(checkpoint))["metadata"].get("calibration") or {}
+    record = read_metadata(checkpoint)["metadata"].get("calibration") or {}
     resolved = {}
     for option, value in options.items():
         key, fallback = AUTO_OPTIONS[option]
