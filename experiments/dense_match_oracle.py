@@ -1,93 +1,152 @@
-"""Where the dense transfer loses: the embedding's matches or the placement (a privileged diagnosis).
+"""Where the dense transfer loses: the embedding's matches, the layer offsets or the placement (a privileged diagnosis).
 
     python experiments/dense_match_oracle.py --task peanuts --seeds 500 501 \
-        [--checkpoint smdjax/dense/checkpoints/sim_gpu_offset --hidden offset --hidden-from mesh]
+        [--checkpoint sim_gpu_offset48] [--hidden auto] [--hidden-from auto] [--yaw-views auto] \
+        [--voxel auto] [--views episode]
 
 For each simulated state of the development instances ``--seeds`` (< 1000) the demonstration's
-skeleton keypoints are transferred twice: by the model (``transfer_keypoints`` with the options
-given) and with **perfect matches** (privileged: every demonstration point matched to the target
-point nearest to its true counterpart, ``smdjax.scoring.template_counterparts``; the same
-displacement placement, no hidden rule). Prints, per state kind, the share within 5% of the
-diagonal for both, split into the keypoints the demonstration's cameras see and those under
-another layer of its cloth (``smdjax.observe.hidden_by_surface``), and the share whose nearest
-observed target point lies within 5% (what any rule that picks an observed point can reach).
+skeleton keypoints are transferred by the model in the evaluation's configuration
+(``smdjax.dense.keypoint_eval``: the same cameras, voxel filter, yaw views and hidden rule; ``auto``
+reads the checkpoint's calibration record like ``experiments/eval_dense.py``) and by three
+privileged variants:
+
+* **true target offsets** (an offset hidden rule only): the model's matches, the layer-offset head's
+  prediction on the target cloud replaced by the true offset from each observed point to the other
+  layer of the object's surface at its template coordinates (the head's training label,
+  ``smdjax.dense.data.other_layer_offsets_at``, at the surface point nearest the observed point);
+* **perfect matches**: every demonstration point matched to the target point nearest to its true
+  counterpart (``smdjax.scoring.template_counterparts``), the same displacement placement, no hidden
+  rule;
+* **nearest observed point**: whether any observed target point lies within 5% (what any rule that
+  picks an observed point can reach).
+
+Prints, per state kind, the share within 5% of the diagonal of each, split into the keypoints the
+demonstration's cameras see and those under another layer of its cloth
+(``smdjax.observe.hidden_by_surface``).
 """
 
 import argparse
 
 import numpy as np
 
+AUTO = "auto"
 
-def main():
+
+def _parse():
+    from smdjax.dense.keypoint_eval import BEST_CHECKPOINT, HIDDEN_FROM, VIEWS
     from smdjax.dense.matching import HIDDEN_RULES
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True, choices=("racket", "peanuts", "hanger", "book"))
     p.add_argument("--seeds", nargs="+", type=int, default=[500, 501])
-    p.add_argument("--checkpoint", default="smdjax/dense/checkpoints/sim_gpu_offset")
-    p.add_argument("--hidden", default="offset", choices=HIDDEN_RULES)
-    p.add_argument("--hidden-from", default="mesh", choices=("cloud", "mesh"))
+    p.add_argument("--checkpoint", default=BEST_CHECKPOINT, help="a packaged checkpoint's name or a folder")
+    p.add_argument("--hidden", default=AUTO, choices=(AUTO, *HIDDEN_RULES))
+    p.add_argument("--hidden-from", default=AUTO, choices=(AUTO, *HIDDEN_FROM))
+    p.add_argument("--yaw-views", nargs="*", default=[AUTO], help="degrees, or auto")
+    p.add_argument("--voxel", default=AUTO, help="voxel filter edge [m] (0: none), or auto")
+    p.add_argument("--views", default="episode", choices=VIEWS)
     a = p.parse_args()
     if any(s >= 1000 for s in a.seeds):
-        raise SystemExit("--seeds must be development seeds (< 1000)")
-    from smdjax import observe as obs_lib
-    from smdjax.dense import keypoint_eval as K
-    from smdjax.dense import sim_states
-    from smdjax.dense.checkpoint import load_model
-    from smdjax.dense.matching import SUPPORT_FRACTION, displacement_positions, transfer_keypoints
-    from smdjax.scoring import surface_positions, template_counterparts
-    from smdjax.tasks import get_task
+        p.error("--seeds must be development seeds (< 1000)")
+    yaw = AUTO if a.yaw_views == [AUTO] else tuple(float(v) for v in a.yaw_views)
+    voxel = a.voxel if a.voxel == AUTO else float(a.voxel)
+    return a, yaw, voxel
 
-    model = load_model(a.checkpoint)
-    cams = obs_lib.default_cameras()
-    centres = np.asarray([c.position for c in cams], np.float32)
-    rng = np.random.default_rng(0)
-    demo = get_task(a.task).build({}, 0)
-    n_demo = demo.scene.cloth.num_particles
-    dq = demo.scene.initial_positions()
-    src = K.observe_scene(demo, dq, np.asarray(demo.rigid_initial_pose), cams, rng)
-    kps = dq[np.asarray(demo.deformable_skeleton)]
-    under = obs_lib.hidden_by_surface(dq[:n_demo], demo.scene.cloth.faces, kps, centres)
-    known = under if a.hidden_from == "mesh" else None
-    # each observed demonstration point's layer: that of its nearest particle
-    nearest = np.linalg.norm(src[:, None] - dq[None, :n_demo], axis=-1).argmin(1)
-    layers = np.asarray(demo.deformable_template)[nearest, 2]
-    rows = []  # (kind, ok model (K,), ok perfect (K,), ok nearest observed (K,))
-    for seed in a.seeds:
-        inst = get_task(a.task).build({}, seed)
-        states = sim_states.ensure_states([a.task], [seed], progress=False)[(a.task, seed)]
-        n = inst.scene.cloth.num_particles
-        truth_at = K.skeleton_counterparts(demo, inst)
-        tris, barys = template_counterparts(demo, dq[:n_demo], inst, src, layers)
-        faces = np.asarray(inst.scene.cloth.faces)
-        for i in range(states["q"].shape[0]):
-            q = states["q"][i]
-            cloud = K.observe_scene(inst, q, states["rigid_pose"][i], cams, rng)
-            truth, tol = truth_at(q[:n]), 0.05 * float(np.linalg.norm(np.ptp(q[:n], axis=0)))
-            res = transfer_keypoints(model, src, kps, cloud, warn=False, camera_centres=centres, hidden=a.hidden,
-                                     source_hidden=known)  # fmt: skip
-            counterpart = surface_positions(q[:n], faces, tris, barys)
-            perfect = np.linalg.norm(counterpart[:, None] - cloud[None], axis=-1).argmin(1)
-            placed, _ = displacement_positions(src, kps, perfect, np.ones(len(src)), cloud,
-                                               SUPPORT_FRACTION * K._diag(src))  # fmt: skip
-            reach = np.linalg.norm(truth[:, None] - cloud[None], axis=-1).min(1) <= tol
-            rows.append((int(states["kind"][i]), np.linalg.norm(res.positions - truth, axis=1) <= tol,
-                         np.linalg.norm(placed - truth, axis=1) <= tol, reach))  # fmt: skip
-    print(f"{a.task} ({sim_states.TASK_FAMILY[a.task]}), seeds {a.seeds}, {a.checkpoint}, hidden={a.hidden}, "
-          f"hidden_from={a.hidden_from}; {int(under.sum())} of {len(kps)} keypoints under another layer")  # fmt: skip
-    print("| kind | model: seen / under | perfect matches: seen / under | nearest observed point: seen / under |")
-    print("|---|---|---|---|")
+
+def _print_table(rows, under, columns):
+    from smdjax.dense import sim_states
+
+    print("| kind | " + " | ".join(f"{c}: seen / under" for c in columns) + " |")
+    print("|---|" + "---|" * len(columns))
     for k, name in enumerate(sim_states.KINDS):
         sel = [r for r in rows if r[0] == k]
         if not sel:
             continue
         cells = []
-        for j in (1, 2, 3):
-            ok = np.stack([r[j] for r in sel])
+        for j in range(len(columns)):
+            ok = np.stack([r[1][j] for r in sel])
             cells.append(" / ".join("-" if not m.any() else f"{ok[:, m].mean():.2f}" for m in (~under, under)))
         print(f"| {name} | " + " | ".join(cells) + " |")
-    model_all = np.mean([r[1].mean() for r in rows])
-    print(f"all states: model {model_all:.2f}, perfect matches {np.mean([r[2].mean() for r in rows]):.2f}")
+    shares = [np.mean([r[1][j].mean() for r in rows]) for j in range(len(columns))]
+    print("all states: " + ", ".join(f"{c} {s:.2f}" for c, s in zip(columns, shares)))
+
+
+def _placements(model, opts, src, kps, cloud, known, centres, perfect, true_offsets):
+    """``[(K, 3)]`` [m]: the keypoints placed by the model, with the true target offsets
+    ``true_offsets (M, 3)`` [m] (when given) and by the perfect matches ``perfect (N,)``."""
+    from smdjax.dense.keypoint_eval import _diag
+    from smdjax.dense.matching import SUPPORT_FRACTION, displacement_positions, embed_batch, transfer_keypoints
+
+    emb = embed_batch(model, [src, cloud], camera_centres=centres, with_offsets=true_offsets is not None,
+                      yaw_views_deg=opts["yaw_views_deg"])  # fmt: skip
+    emb, off = emb if true_offsets is not None else (emb, None)
+    kw = dict(warn=False, camera_centres=centres, embeddings=emb, hidden=opts["hidden"], source_hidden=known)
+    placed = [transfer_keypoints(model, src, kps, cloud, offsets=off, **kw).positions]
+    if true_offsets is not None:
+        placed.append(transfer_keypoints(model, src, kps, cloud, offsets=(off[0], true_offsets), **kw).positions)
+    ones = np.ones(len(src))
+    placed.append(displacement_positions(src, kps, perfect, ones, cloud, SUPPORT_FRACTION * _diag(src))[0])
+    return placed
+
+
+def main():
+    a, yaw, voxel = _parse()
+    from smdjax import observe as obs_lib
+    from smdjax.dense import keypoint_eval as K
+    from smdjax.dense import sim_states
+    from smdjax.dense.checkpoint import load_model
+    from smdjax.dense.data import other_layer_offsets_at, task_object
+    from smdjax.dense.matching import OFFSET_RULES
+    from smdjax.geometry_np import voxel_downsample
+    from smdjax.scoring import surface_positions, template_counterparts
+    from smdjax.tasks import get_task
+
+    opts = K.resolve_auto_options(a.checkpoint, hidden=a.hidden, hidden_from=a.hidden_from, yaw_views_deg=yaw,
+                                  voxel=voxel)  # fmt: skip
+    model = load_model(a.checkpoint)
+    offsets = opts["hidden"] in OFFSET_RULES
+    cams = K.eval_cameras(a.task, a.views)
+    centres = np.asarray([c.position for c in cams], np.float32)
+    rng = np.random.default_rng([0, sim_states.TASKS.index(a.task)])
+
+    def filtered(cloud):
+        return voxel_downsample(cloud, opts["voxel"]).astype(np.float32) if opts["voxel"] > 0 else cloud
+
+    demo = get_task(a.task).build({}, 0)
+    n_demo = demo.scene.cloth.num_particles
+    dq = demo.scene.initial_positions()
+    src = filtered(K.observe_scene(demo, dq, np.asarray(demo.rigid_initial_pose), cams, rng))
+    K.observe_tool(demo, cams, rng)  # the evaluation's draws, in its order: its clouds
+    kps = dq[np.asarray(demo.deformable_skeleton)]
+    under = obs_lib.hidden_by_surface(dq[:n_demo], demo.scene.cloth.faces, kps, centres)
+    known = under if opts["hidden_from"] == "mesh" else None
+    # each observed demonstration point's layer: that of its nearest particle
+    nearest = np.linalg.norm(src[:, None] - dq[None, :n_demo], axis=-1).argmin(1)
+    layers = np.asarray(demo.deformable_template)[nearest, 2]
+    columns = ["model"] + (["true target offsets"] if offsets else []) + ["perfect matches", "nearest observed point"]
+    rows = []  # (kind, [ok (K,) per column])
+    for seed in a.seeds:
+        mesh, inst = task_object(a.task, seed)
+        states = sim_states.ensure_states([a.task], [seed], progress=False)[(a.task, seed)]
+        n = inst.scene.cloth.num_particles
+        truth_at = K.skeleton_counterparts(demo, inst)
+        tris, barys = template_counterparts(demo, dq[:n_demo], inst, src, layers)
+        faces = np.asarray(inst.scene.cloth.faces)
+        K.observe_tool(inst, cams, rng)
+        for i in range(states["q"].shape[0]):
+            q = states["q"][i]
+            cloud = filtered(K.observe_scene(inst, q, states["rigid_pose"][i], cams, rng))
+            truth, tol = truth_at(q[:n]), 0.05 * float(np.linalg.norm(np.ptp(q[:n], axis=0)))
+            counterpart = surface_positions(q[:n], faces, tris, barys)
+            perfect = np.linalg.norm(counterpart[:, None] - cloud[None], axis=-1).argmin(1)
+            true_off = other_layer_offsets_at(mesh, q[:n], cloud) if offsets else None
+            placed = _placements(model, opts, src, kps, cloud, known, centres, perfect, true_off)
+            ok = [np.linalg.norm(p - truth, axis=1) <= tol for p in placed]
+            ok.append(np.linalg.norm(truth[:, None] - cloud[None], axis=-1).min(1) <= tol)
+            rows.append((int(states["kind"][i]), ok))
+    print(f"{a.task} ({sim_states.TASK_FAMILY[a.task]}), seeds {a.seeds}, {a.checkpoint}, {opts}, views={a.views}; "
+          f"{int(under.sum())} of {len(kps)} keypoints under another layer")  # fmt: skip
+    _print_table(rows, under, columns)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,17 @@ def test_labels_point_to_the_other_layer_at_the_same_template_uv():
     assert np.all(s["layer_offset"][~seen] == 0)
 
 
+def test_offsets_at_observed_points_are_the_labels_of_their_surface_points():
+    gap = 0.03
+    mesh = make_pocket(0.30, 0.25, 7, 6, layer_gap=gap)
+    lifted = mesh.vertices + np.where((mesh.template[:, 2] > 0.75)[:, None], [0.02, 0.0, 0.10], 0.0)
+    top = mesh.template[:, 2] > 0.75
+    # points 1 mm above the raised top layer's vertices: their nearest surface points are those vertices
+    off = data.other_layer_offsets_at(mesh, lifted, lifted[top] + [0.0, 0.0, 0.001])
+    np.testing.assert_allclose(off, data.other_layer_offsets(mesh, lifted)[top], atol=1e-6)
+    np.testing.assert_allclose(np.median(off, axis=0), [-0.02, 0.0, -gap - 0.10], atol=1e-6)
+
+
 def test_network_returns_offsets_in_metres_only_with_the_head():
     points = jnp.asarray(np.random.default_rng(0).normal(size=(2, 64, 3)) * 0.1, jnp.float32)
     mask = jnp.ones((2, 64), bool).at[1, 40:].set(False)

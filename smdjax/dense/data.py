@@ -589,6 +589,18 @@ def other_layer_offsets(mesh: ClothMesh, vertices: np.ndarray) -> np.ndarray:
     return (surface_positions(v, mesh.faces, tris, barys) - v).astype(np.float32)
 
 
+def other_layer_offsets_at(mesh: ClothMesh, vertices: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(M, 3)`` [m]: the true layer offset (:func:`other_layer_offsets`) at ``points (M, 3)`` [m]
+    observed on ``mesh`` at ``vertices (V, 3)`` [m], interpolated at each point's nearest surface
+    point: the head's label for a cloud whose triangles are not known (a privileged diagnosis,
+    ``experiments/dense_match_oracle.py``)."""
+    from smdjax.scoring import closest_surface_points
+
+    v = np.asarray(vertices, np.float64)
+    tri, bary, _ = closest_surface_points(v, mesh.faces, points)
+    return obs_lib.interpolate_vertex_attribute(mesh.faces, tri, bary, other_layer_offsets(mesh, v)).astype(np.float32)
+
+
 def _skeleton_surface(mesh: ClothMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(coords (S, 3), triangle (S,), barycentric (S, 3))``: the family skeleton coordinates of
     ``mesh`` and the surface points carrying them, looked up once per mesh (the lookup costs about
