@@ -71,16 +71,16 @@ def _print_table(rows, under, columns):
     print("all states: " + ", ".join(f"{c} {s:.2f}" for c, s in zip(columns, shares)))
 
 
-def _placements(model, opts, src, kps, cloud, known, centres, perfect, true_offsets):
+def _placements(model, cfg, src, kps, cloud, known, centres, perfect, true_offsets):
     """``[(K, 3)]`` [m]: the keypoints placed by the model, with the true target offsets
     ``true_offsets (M, 3)`` [m] (when given) and by the perfect matches ``perfect (N,)``."""
     from smdjax.dense.keypoint_eval import _diag
     from smdjax.dense.matching import SUPPORT_FRACTION, displacement_positions, embed_batch, transfer_keypoints
 
     emb = embed_batch(model, [src, cloud], camera_centres=centres, with_offsets=true_offsets is not None,
-                      yaw_views_deg=opts["yaw_views_deg"])  # fmt: skip
+                      yaw_views_deg=cfg.yaw_views_deg)  # fmt: skip
     emb, off = emb if true_offsets is not None else (emb, None)
-    kw = dict(warn=False, camera_centres=centres, embeddings=emb, hidden=opts["hidden"], source_hidden=known)
+    kw = dict(warn=False, camera_centres=centres, embeddings=emb, hidden=cfg.hidden, source_hidden=known)
     placed = [transfer_keypoints(model, src, kps, cloud, offsets=off, **kw).positions]
     if true_offsets is not None:
         placed.append(transfer_keypoints(model, src, kps, cloud, offsets=(off[0], true_offsets), **kw).positions)
@@ -91,35 +91,26 @@ def _placements(model, opts, src, kps, cloud, known, centres, perfect, true_offs
 
 def main():
     a, yaw, voxel = _parse()
-    from smdjax import observe as obs_lib
     from smdjax.dense import keypoint_eval as K
     from smdjax.dense import sim_states
     from smdjax.dense.checkpoint import load_model
     from smdjax.dense.data import other_layer_offsets_at, task_object
     from smdjax.dense.matching import OFFSET_RULES
-    from smdjax.geometry_np import voxel_downsample
     from smdjax.scoring import surface_positions, template_counterparts
-    from smdjax.tasks import get_task
 
     opts = K.resolve_auto_options(a.checkpoint, hidden=a.hidden, hidden_from=a.hidden_from, yaw_views_deg=yaw,
                                   voxel=voxel)  # fmt: skip
+    cfg = K.KeypointEvalConfig(tasks=(a.task,), hidden=opts["hidden"], hidden_from=opts["hidden_from"],
+                               yaw_views_deg=tuple(float(v) for v in opts["yaw_views_deg"] or ()), views=a.views,
+                               voxel=float(opts["voxel"]))  # fmt: skip
     model = load_model(a.checkpoint)
-    offsets = opts["hidden"] in OFFSET_RULES
-    cams = K.eval_cameras(a.task, a.views)
-    centres = np.asarray([c.position for c in cams], np.float32)
-    rng = np.random.default_rng([0, sim_states.TASKS.index(a.task)])
-
-    def filtered(cloud):
-        return voxel_downsample(cloud, opts["voxel"]).astype(np.float32) if opts["voxel"] > 0 else cloud
-
-    demo = get_task(a.task).build({}, 0)
+    offsets = cfg.hidden in OFFSET_RULES
+    filtered = K.voxel_filter(cfg.voxel)
+    rng = np.random.default_rng([cfg.observation_seed, sim_states.TASKS.index(a.task)])
+    shown = K.observe_demonstration(a.task, cfg, rng)  # the evaluation's draws, in its order: its clouds
+    demo, dq, cams, centres = shown.instance, shown.q, shown.cameras, shown.centres
+    src, kps, under, known = shown.cloud, shown.keypoints, shown.under, shown.source_hidden
     n_demo = demo.scene.cloth.num_particles
-    dq = demo.scene.initial_positions()
-    src = filtered(K.observe_scene(demo, dq, np.asarray(demo.rigid_initial_pose), cams, rng))
-    K.observe_tool(demo, cams, rng)  # the evaluation's draws, in its order: its clouds
-    kps = dq[np.asarray(demo.deformable_skeleton)]
-    under = obs_lib.hidden_by_surface(dq[:n_demo], demo.scene.cloth.faces, kps, centres)
-    known = under if opts["hidden_from"] == "mesh" else None
     # each observed demonstration point's layer: that of its nearest particle
     nearest = np.linalg.norm(src[:, None] - dq[None, :n_demo], axis=-1).argmin(1)
     layers = np.asarray(demo.deformable_template)[nearest, 2]
@@ -140,7 +131,7 @@ def main():
             counterpart = surface_positions(q[:n], faces, tris, barys)
             perfect = np.linalg.norm(counterpart[:, None] - cloud[None], axis=-1).argmin(1)
             true_off = other_layer_offsets_at(mesh, q[:n], cloud) if offsets else None
-            placed = _placements(model, opts, src, kps, cloud, known, centres, perfect, true_off)
+            placed = _placements(model, cfg, src, kps, cloud, known, centres, perfect, true_off)
             ok = [np.linalg.norm(p - truth, axis=1) <= tol for p in placed]
             ok.append(np.linalg.norm(truth[:, None] - cloud[None], axis=-1).min(1) <= tol)
             rows.append((int(states["kind"][i]), ok))

@@ -1,6 +1,7 @@
 """experiments/eval_dense.py in a reduced form: the committed held-out states, the table, the last
 line, and the committed checkpoint against the xyz baseline on held-out racket bags."""
 
+import dataclasses
 import json
 import re
 import shutil
@@ -159,3 +160,18 @@ def test_checkpoints_resolve_by_folder_or_packaged_name(tmp_path):
         checkpoint.resolve_checkpoint("sim_gpu_offset1000")
     with pytest.raises(checkpoint.CheckpointError, match="packaged"):
         K.run(checkpoint="sim_gpu_offset1000", tasks=("racket",), seeds=(10000,), progress=False)
+
+
+def test_the_demonstration_is_observed_once_for_every_evaluation():
+    cfg = K.KeypointEvalConfig(tasks=("peanuts",), hidden_from="mesh", voxel=0.015)
+    shown = K.observe_demonstration("peanuts", cfg, np.random.default_rng(0))
+    assert shown.cloud.shape[1] == 3 and shown.tool.shape[1] == 3
+    assert shown.keypoints.shape == (shown.under.shape[0], 3) and shown.under.any()
+    np.testing.assert_array_equal(shown.source_hidden, shown.under)
+    unfiltered = K.observe_demonstration("peanuts", dataclasses.replace(cfg, voxel=0.0), np.random.default_rng(0))
+    assert unfiltered.source_hidden is not None and unfiltered.cloud.shape[0] > shown.cloud.shape[0]
+    by_cloud = K.observe_demonstration(
+        "peanuts", dataclasses.replace(cfg, hidden_from="cloud"), np.random.default_rng(0)
+    )
+    assert by_cloud.source_hidden is None
+    np.testing.assert_array_equal(by_cloud.cloud, shown.cloud)  # same draws, same filter

@@ -160,6 +160,56 @@ def observe_tool(instance, cameras, rng) -> np.ndarray:
     return np.concatenate(clouds).astype(np.float32)
 
 
+def voxel_filter(voxel: float):
+    """The filter :class:`KeypointEvalConfig` ``voxel`` applies to the deformable's clouds: a function
+    ``(N, 3) -> (N', 3)`` [m] keeping one point per voxel of edge ``voxel`` [m] (0: the identity)."""
+    from smdjax.geometry_np import voxel_downsample
+
+    def filtered(cloud: np.ndarray) -> np.ndarray:
+        return voxel_downsample(cloud, voxel).astype(np.float32) if voxel > 0 else cloud
+
+    return filtered
+
+
+@dataclasses.dataclass(frozen=True)
+class Demonstration:
+    """The evaluation's demonstration of one task as its cameras see it (:func:`observe_demonstration`).
+
+    Attributes: instance (the task instance ``demo_seed``, at rest); q ``(P, 3)`` [m] its particles;
+    cameras; centres ``(C, 3)`` [m]; cloud ``(N, 3)`` [m] the deformable's observed cloud (voxel
+    filtered); tool ``(T, 3)`` [m] the tool's observed points in its body frame; keypoints ``(K, 3)``
+    [m] the skeleton keypoints; under ``(K,)`` bool, those under another layer of the demonstration's
+    own surface from every camera (:func:`smdjax.observe.hidden_by_surface`); source_hidden: ``under``
+    with ``hidden_from="mesh"``, else None (``transfer_keypoints(source_hidden=...)``)."""
+
+    instance: object
+    q: np.ndarray
+    cameras: tuple
+    centres: np.ndarray
+    cloud: np.ndarray
+    tool: np.ndarray
+    keypoints: np.ndarray
+    under: np.ndarray
+    source_hidden: np.ndarray | None
+
+
+def observe_demonstration(task: str, cfg: KeypointEvalConfig, rng: np.random.Generator) -> Demonstration:
+    """The demonstration of ``task`` observed by ``cfg``'s cameras: the deformable's cloud, then the
+    tool (two draws of ``rng``, in that order, as every evaluation makes them)."""
+    from smdjax.tasks import get_task
+
+    cameras = eval_cameras(task, cfg.views)
+    centres = np.asarray([c.position for c in cameras], np.float32)
+    demo = get_task(task).build({}, cfg.demo_seed)
+    q = demo.scene.initial_positions()
+    cloud = voxel_filter(cfg.voxel)(observe_scene(demo, q, np.asarray(demo.rigid_initial_pose), cameras, rng))
+    tool = observe_tool(demo, cameras, rng)
+    keypoints = q[np.asarray(demo.deformable_skeleton)]
+    under = obs_lib.hidden_by_surface(q[: demo.scene.cloth.num_particles], demo.scene.cloth.faces, keypoints, centres)
+    hidden = under if cfg.hidden_from == "mesh" else None
+    return Demonstration(demo, q, cameras, centres, cloud, tool, keypoints, under, hidden)
+
+
 def _fps_rows(points: np.ndarray, count: int) -> np.ndarray:
     import jax.numpy as jnp
 
@@ -196,27 +246,15 @@ def evaluate_keypoints(model, cfg: KeypointEvalConfig = KeypointEvalConfig(), pr
         transfer_keypoints,
     )
     from smdjax.dense.rigid import transfer_rigid_keypoints
-    from smdjax.geometry_np import voxel_downsample
     from smdjax.tasks import get_task
 
-    def filtered(cloud):
-        return voxel_downsample(cloud, cfg.voxel).astype(np.float32) if cfg.voxel > 0 else cloud
-
+    filtered = voxel_filter(cfg.voxel)
     out = {}
     for task in cfg.tasks:
-        cameras = eval_cameras(task, cfg.views)
-        centres = np.asarray([c.position for c in cameras], np.float32)
         rng = np.random.default_rng([cfg.observation_seed, sim_states.TASKS.index(task)])
-        demo = get_task(task).build({}, cfg.demo_seed)
-        dq = demo.scene.initial_positions()
-        src_cloud = filtered(observe_scene(demo, dq, np.asarray(demo.rigid_initial_pose), cameras, rng))
-        src_tool = observe_tool(demo, cameras, rng)
-        src_kp = dq[np.asarray(demo.deformable_skeleton)]
-        src_hidden = None
-        if cfg.hidden_from == "mesh":
-            src_hidden = obs_lib.hidden_by_surface(
-                dq[: demo.scene.cloth.num_particles], demo.scene.cloth.faces, src_kp, centres
-            )
+        shown = observe_demonstration(task, cfg, rng)
+        demo, cameras, centres = shown.instance, shown.cameras, shown.centres
+        src_cloud, src_tool, src_kp, src_hidden = shown.cloud, shown.tool, shown.keypoints, shown.source_hidden
         rigid_ids = _fps_rows(np.asarray(demo.scene.rigid.mesh_vertices), RIGID_KEYPOINTS)
         src_rkp = np.asarray(demo.scene.rigid.mesh_vertices)[rigid_ids]
         acc: dict = {"deformable": {}, "rigid": {}}
