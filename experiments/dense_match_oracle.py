@@ -1,7 +1,7 @@
 """Where the dense transfer loses: the embedding's matches, the layer offsets or the placement (a privileged diagnosis).
 
     python experiments/dense_match_oracle.py --task peanuts --seeds 500 501 \
-        [--checkpoint sim_gpu_offset48] [--hidden auto] [--hidden-from auto] [--yaw-views auto] \
+        [--checkpoint sim_gpu_offset96] [--hidden auto] [--hidden-from auto] [--yaw-views auto] \
         [--voxel auto] [--views episode]
 
 For each simulated state of the development instances ``--seeds`` (< 1000) the demonstration's

@@ -40,9 +40,9 @@ def eval_set():
     return {s: data.generate_split(EVAL_DATA, s, progress=False) for s in ("test_seen", "test_novel")}
 
 
-# "sim_gpu_xyz", "sim_gpu_offset", "sim_gpu_offset48": GPU runs of the task-family recipe (docs/dense.md
+# "sim_gpu_xyz", "sim_gpu_offset", "sim_gpu_offset96": GPU runs of the task-family recipe (docs/dense.md
 # "Results"), shipped beside the default; the last two with the layer-offset head, the third fine-tuned further.
-@pytest.mark.parametrize("name", ["default", "sim_gpu_xyz", "sim_gpu_offset", "sim_gpu_offset48"])
+@pytest.mark.parametrize("name", ["default", "sim_gpu_xyz", "sim_gpu_offset", "sim_gpu_offset96"])
 def test_shipped_checkpoint_beats_xyz_baseline(name, model, eval_set):
     shipped = model if name == "default" else dense.load_model(name)
     r = evaluate.evaluate_methods({"xyz": "xyz", "model": shipped}, eval_set, progress=False)

@@ -160,7 +160,7 @@ def test_offset_loss_enters_the_3d_stage_and_needs_labels():
 
 
 @pytest.mark.parametrize(("name", "rule", "views"), [("sim_gpu_offset", "offset", None),
-                                                     ("sim_gpu_offset48", "offset_pooled", "episode")])  # fmt: skip
+                                                     ("sim_gpu_offset96", "offset_pooled", "episode")])  # fmt: skip
 def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule(name, rule, views):
     from smdjax.dense import checkpoint
 

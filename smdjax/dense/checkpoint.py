@@ -110,7 +110,7 @@ def packaged_checkpoints() -> tuple[str, ...]:
 
 def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
     """The folder of ``checkpoint``: ``None`` or ``"default"`` (:data:`DEFAULT_CHECKPOINT`), an existing
-    folder, or the name of a packaged checkpoint (:func:`packaged_checkpoints`, e.g. ``"sim_gpu_offset48"``).
+    folder, or the name of a packaged checkpoint (:func:`packaged_checkpoints`, e.g. ``"sim_gpu_offset96"``).
 
     Raises:
       CheckpointError: none of these, naming the packaged checkpoints.

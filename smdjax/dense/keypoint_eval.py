@@ -458,7 +458,7 @@ def format_reliability(rows: list[dict], threshold: float | None) -> str:
 
 #: The packaged checkpoint :func:`run` evaluates by default (the best measured; the episodes' tracker loads
 #: ``"default"``, :data:`smdjax.dense.checkpoint.DEFAULT_CHECKPOINT`).
-BEST_CHECKPOINT = "sim_gpu_offset48"
+BEST_CHECKPOINT = "sim_gpu_offset96"
 
 #: Options of :func:`run` that ``"auto"`` takes from the checkpoint's calibration record (the configuration
 #: its confidence was fitted in, :mod:`smdjax.dense.calibration`): option -> (key of the record, value when

@@ -1,7 +1,7 @@
 # Keypoint transfer to held-out shapes (smdjax.dense.keypoint_eval.run; docs/dense.md "Results"):
 #   python experiments/eval_dense.py
 # checkpoint: a checkpoint folder or the name of a packaged one (smdjax/dense/checkpoints/): the default is
-# the best measured, sim_gpu_offset48 (a model with the layer-offset head); "default" is the one the episodes'
+# the best measured, sim_gpu_offset96 (a model with the layer-offset head); "default" is the one the episodes'
 # tracker loads. The demonstration instance (demo_seed, at rest) is transferred to the held-out instances
 # `seeds` in their committed simulated states (smdjax/dense/eval_states/); max_states: states per instance,
 # evenly spread over the kinds (null: all 16, 48 states a family, about 6 minutes on a 2-core CPU; 6: 18 states).
@@ -19,7 +19,7 @@
 #   python experiments/eval_dense.py checkpoint=default hidden=surface hidden_from=cloud "yaw_views_deg=[]" voxel=0
 # states_dir: null (the committed held-out states) or "cache" (smdjax.dense.sim_states' cache, simulated
 # when missing: for development seeds, e.g. seeds=[500,501]).
-checkpoint: sim_gpu_offset48
+checkpoint: sim_gpu_offset96
 tasks: [racket, peanuts, hanger, book]
 demo_seed: 0
 seeds: [10000, 10001, 10002]
