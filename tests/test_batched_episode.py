@@ -3,7 +3,8 @@
 One tiny racket batch, the demonstrated instance (seed 0, its world restarted after the
 demonstration) and a novel one (seed 5), against the same two episodes run one by one: the same
 outcome, the same executed truth, the same keypoint errors, one demonstration instead of two, and
-every world step and belief prediction of the execution batched.
+every world step and belief prediction of the execution batched. Those two comparisons run four
+episodes (about 100 s on a 2-core CPU): slow suite, ``python -m pytest -m slow tests/test_batched_episode.py``.
 """
 
 import dataclasses
@@ -63,6 +64,7 @@ def episodes():
     return alone, together, (batched_calls, alone_calls)
 
 
+@pytest.mark.slow  # four tiny episodes, about 100 s on a 2-core CPU
 def test_a_batch_reproduces_the_episodes_run_one_by_one(episodes):
     alone, together, _ = episodes
     for a, b in zip(alone, together):
@@ -85,6 +87,7 @@ def test_a_batch_reproduces_the_episodes_run_one_by_one(episodes):
     assert outcome == (True, [])
 
 
+@pytest.mark.slow  # four tiny episodes, about 100 s on a 2-core CPU
 def test_a_batch_demonstrates_once_and_steps_its_worlds_together(episodes):
     _, together, (calls, alone) = episodes
     assert calls["World.demonstrate"] == 1 and alone["World.demonstrate"] == len(SEEDS)

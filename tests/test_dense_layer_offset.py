@@ -5,6 +5,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 from smdjax.scenes.cloth import make_pocket
 
 from smdjax.dense import data, losses
@@ -47,7 +48,8 @@ def test_offsets_at_observed_points_are_the_labels_of_their_surface_points():
 def test_network_returns_offsets_in_metres_only_with_the_head():
     points = jnp.asarray(np.random.default_rng(0).normal(size=(2, 64, 3)) * 0.1, jnp.float32)
     mask = jnp.ones((2, 64), bool).at[1, 40:].set(False)
-    emb, off = make_network(OFFSET_NET)(points, mask, offsets=True)
+    # Jitted: compiling the whole call costs a few seconds, eager op-by-op compilation about 20 s.
+    emb, off = nnx.jit(lambda net, p, m: net(p, m, offsets=True))(make_network(OFFSET_NET), points, mask)
     assert emb.shape == (2, 64, OFFSET_NET.embed_dim) and off.shape == (2, 64, 3)
     assert float(jnp.abs(off[1, 40:]).max()) == 0.0
     plain = make_network(dataclasses.replace(TINY_CONFIG, canonical_frame=False))
@@ -149,14 +151,16 @@ def test_offset_loss_enters_the_3d_stage_and_needs_labels():
     model = make_network(OFFSET_NET)
     import jax
 
-    total, parts = tr.triplet_loss(model, batch, jax.random.key(0), cfg, planar=False, with_c2f=True)
+    # Jitted (the loss configuration static), as training calls it: eager op-by-op compilation is slow.
+    loss = nnx.jit(tr.triplet_loss, static_argnames=("cfg", "planar", "with_c2f"))
+    total, parts = loss(model, batch, jax.random.key(0), cfg=cfg, planar=False, with_c2f=True)
     assert float(parts["offset"]) > 0 and np.isfinite(float(total))
     off_cfg = dataclasses.replace(cfg, offset_weight=0.0)
-    total0, _ = tr.triplet_loss(model, batch, jax.random.key(0), off_cfg, planar=False, with_c2f=True)
+    total0, _ = loss(model, batch, jax.random.key(0), cfg=off_cfg, planar=False, with_c2f=True)
     assert float(total) == pytest.approx(float(total0) + float(parts["offset"]), rel=1e-5)
     del batch["layer_offset"]
     with pytest.raises(ValueError, match="layer_offset labels"):
-        tr.triplet_loss(model, batch, jax.random.key(0), cfg, planar=False, with_c2f=True)
+        loss(model, batch, jax.random.key(0), cfg=cfg, planar=False, with_c2f=True)
 
 
 @pytest.mark.parametrize(("name", "rule", "views"), [("sim_gpu_offset", "offset", None),
