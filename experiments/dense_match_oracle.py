@@ -22,7 +22,10 @@ privileged variants:
 
 Prints, per state kind, the share within 5% of the diagonal of each, split into the keypoints the
 demonstration's cameras see and those under another layer of its cloth
-(``smdjax.observe.hidden_by_surface``).
+(``smdjax.observe.hidden_by_surface``), and (an offset hidden rule only) the layer-offset head's mean
+error on the target's observed points beside the mean true offset [mm]. ``--seeds`` may name training
+seeds too (below the training configuration's ``data.sim_seeds``): the head's error on states it was
+trained on against development ones tells underfitting from a generalisation gap.
 """
 
 import argparse
@@ -56,8 +59,10 @@ def _parse():
 def _print_table(rows, under, columns):
     from smdjax.dense import sim_states
 
-    print("| kind | " + " | ".join(f"{c}: seen / under" for c in columns) + " |")
-    print("|---|" + "---|" * len(columns))
+    with_offsets = rows[0][2] is not None
+    extra = " offset error / true offset [mm] |" if with_offsets else ""
+    print("| kind | " + " | ".join(f"{c}: seen / under" for c in columns) + " |" + extra)
+    print("|---|" + "---|" * (len(columns) + with_offsets))
     for k, name in enumerate(sim_states.KINDS):
         sel = [r for r in rows if r[0] == k]
         if not sel:
@@ -66,14 +71,18 @@ def _print_table(rows, under, columns):
         for j in range(len(columns)):
             ok = np.stack([r[1][j] for r in sel])
             cells.append(" / ".join("-" if not m.any() else f"{ok[:, m].mean():.2f}" for m in (~under, under)))
+        if with_offsets:
+            err, size = np.mean([r[2] for r in sel], axis=0) * 1e3
+            cells.append(f"{err:.1f} / {size:.1f}")
         print(f"| {name} | " + " | ".join(cells) + " |")
     shares = [np.mean([r[1][j].mean() for r in rows]) for j in range(len(columns))]
     print("all states: " + ", ".join(f"{c} {s:.2f}" for c, s in zip(columns, shares)))
 
 
 def _placements(model, cfg, src, kps, cloud, known, centres, perfect, true_offsets):
-    """``[(K, 3)]`` [m]: the keypoints placed by the model, with the true target offsets
-    ``true_offsets (M, 3)`` [m] (when given) and by the perfect matches ``perfect (N,)``."""
+    """``([(K, 3)], offsets)``: the keypoints [m] placed by the model, with the true target offsets
+    ``true_offsets (M, 3)`` [m] (when given) and by the perfect matches ``perfect (N,)``; and the
+    model's target offsets ``(M, 3)`` [m] (``None`` without ``true_offsets``)."""
     from smdjax.dense.keypoint_eval import _diag
     from smdjax.dense.matching import SUPPORT_FRACTION, displacement_positions, embed_batch, transfer_keypoints
 
@@ -86,7 +95,7 @@ def _placements(model, cfg, src, kps, cloud, known, centres, perfect, true_offse
         placed.append(transfer_keypoints(model, src, kps, cloud, offsets=(off[0], true_offsets), **kw).positions)
     ones = np.ones(len(src))
     placed.append(displacement_positions(src, kps, perfect, ones, cloud, SUPPORT_FRACTION * _diag(src))[0])
-    return placed
+    return placed, (None if off is None else off[1])
 
 
 def main():
@@ -115,7 +124,7 @@ def main():
     nearest = np.linalg.norm(src[:, None] - dq[None, :n_demo], axis=-1).argmin(1)
     layers = np.asarray(demo.deformable_template)[nearest, 2]
     columns = ["model"] + (["true target offsets"] if offsets else []) + ["perfect matches", "nearest observed point"]
-    rows = []  # (kind, [ok (K,) per column])
+    rows = []  # (kind, [ok (K,) per column], (mean offset error, mean true offset) [m] or None)
     for seed in a.seeds:
         mesh, inst = task_object(a.task, seed)
         states = sim_states.ensure_states([a.task], [seed], progress=False)[(a.task, seed)]
@@ -131,10 +140,12 @@ def main():
             counterpart = surface_positions(q[:n], faces, tris, barys)
             perfect = np.linalg.norm(counterpart[:, None] - cloud[None], axis=-1).argmin(1)
             true_off = other_layer_offsets_at(mesh, q[:n], cloud) if offsets else None
-            placed = _placements(model, cfg, src, kps, cloud, known, centres, perfect, true_off)
+            placed, off = _placements(model, cfg, src, kps, cloud, known, centres, perfect, true_off)
             ok = [np.linalg.norm(p - truth, axis=1) <= tol for p in placed]
             ok.append(np.linalg.norm(truth[:, None] - cloud[None], axis=-1).min(1) <= tol)
-            rows.append((int(states["kind"][i]), ok))
+            errors = None if off is None else (np.linalg.norm(off - true_off, axis=1).mean(),
+                                               np.linalg.norm(true_off, axis=1).mean())  # fmt: skip
+            rows.append((int(states["kind"][i]), ok, errors))
     print(f"{a.task} ({sim_states.TASK_FAMILY[a.task]}), seeds {a.seeds}, {a.checkpoint}, {opts}, views={a.views}; "
           f"{int(under.sum())} of {len(kps)} keypoints under another layer")  # fmt: skip
     _print_table(rows, under, columns)
