@@ -23,7 +23,8 @@ privileged variants:
 Prints, per state kind, the share within 5% of the diagonal of each, split into the keypoints the
 demonstration's cameras see and those under another layer of its cloth
 (``smdjax.observe.hidden_by_surface``), and (an offset hidden rule only) the layer-offset head's mean
-error on the target's observed points beside the mean true offset [mm]. ``--seeds`` may name training
+error on the target's observed points beside their mean true offset [mm] (each a state's mean, averaged
+over the kind's states). ``--seeds`` may name training
 seeds too (below the training configuration's ``data.sim_seeds``): the head's error on states it was
 trained on against development ones tells underfitting from a generalisation gap.
 """
