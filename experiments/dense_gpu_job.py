@@ -14,7 +14,9 @@ clouds) and ``<variant>.tar`` (exported models, histories, loss curves).
     python experiments/dense_gpu_job.py --config ... --out OUT --set data.sim_seeds=12 --set finetune.max_seconds=500
 
 ``--set KEY=VALUE`` overrides one entry of the config's ``train`` section (dotted path, the value read
-as YAML; every variant gets it), checked before any data is made; the full config each variant
+as YAML; every variant gets it), ``--variant-set VARIANT:KEY=VALUE`` one variant's only (two of a kind
+train side by side under labels, ``--variants offset,offset-w3 --variant-set offset-w3:loss.offset_weight=3``;
+the data set stays shared, so not ``data.*``), all checked before any data is made; the full config each variant
 trained with is recorded in its checkpoint's metadata. ``--init-from CHECKPOINT`` fine-tunes an
 exported model further instead (teacher and distillation skipped; its network must equal every
 variant's student network, checked before any data is made), e.g. a committed model on more data:
@@ -71,13 +73,42 @@ def apply_overrides(train: dict, overrides: list[str]) -> dict:
     return train
 
 
+def variant_base(variant: str) -> str:
+    """The kind of ``variant``: its name up to the first ``-`` (``offset-w3`` -> ``offset``), one of :data:`VARIANTS`.
+
+    A label after the ``-`` names a variant of the same kind with its own ``--variant-set`` overrides,
+    so that two of a kind train side by side (each in its own work folder)."""
+    base = variant.split("-", 1)[0]
+    if base not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; known kinds: {VARIANTS} (a label may follow: offset-w3)")
+    return base
+
+
+def variant_overrides(variant: str, variant_sets: list[str]) -> list[str]:
+    """The ``KEY=VALUE`` items of the ``NAME:KEY=VALUE`` entries of ``variant_sets`` whose ``NAME`` is ``variant``."""
+    out = []
+    for item in variant_sets:
+        name, sep, override = item.partition(":")
+        if not sep or not name:
+            raise ValueError(f"--variant-set {item!r}: expected VARIANT:KEY=VALUE, e.g. offset-w3:loss.offset_weight=3")
+        if name == variant:
+            out.append(override)
+    return out
+
+
 def variant_config(cfg: dict, variant: str, smoke: bool, overrides: list[str] = ()) -> dict:
-    """The train config of ``variant`` (``xyz``: no normal features; ``offset``: xyz with the layer-offset
-    head and loss, ``NetworkConfig.layer_offset``), after ``overrides`` (:func:`apply_overrides`),
-    shrunk with ``smoke``."""
-    train = apply_overrides(cfg["train"], list(overrides))
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; known: {VARIANTS}")
+    """The train config of ``variant`` (kind :func:`variant_base`: ``xyz``: no normal features; ``offset``:
+    xyz with the layer-offset head and loss, ``NetworkConfig.layer_offset``, weight :data:`OFFSET_WEIGHT`),
+    then ``overrides`` (:func:`apply_overrides`; they win over the kind's settings), shrunk with ``smoke``."""
+    base = variant_base(variant)
+    train = copy.deepcopy(cfg["train"])
+    for net in ("teacher_network", "student_network"):
+        if base in ("xyz", "offset"):
+            train[net] = {**train[net], "normal_features": False}
+    if base == "offset":
+        train["student_network"] = {**train["student_network"], "layer_offset": True}
+        train["loss"] = {**train.get("loss", {}), "offset_weight": OFFSET_WEIGHT}
+    train = apply_overrides(train, list(overrides))
     if smoke:
         train["data"].update(train_objects=1, novel_objects=1, flat_per_object=2, mild_per_object=2,
                              train_per_object=2, test_per_object=2, num_points=128, sim_views=1)  # fmt: skip
@@ -85,12 +116,6 @@ def variant_config(cfg: dict, variant: str, smoke: bool, overrides: list[str] = 
             train[st].update(steps=3, batch_size=2, warmup_steps=1, max_seconds=None)
         for net in ("teacher_network", "student_network"):
             train[net] = {**train[net], "preset": "tiny"}
-    for net in ("teacher_network", "student_network"):
-        if variant in ("xyz", "offset"):
-            train[net] = {**train[net], "normal_features": False}
-    if variant == "offset":
-        train["student_network"] = {**train["student_network"], "layer_offset": True}
-        train["loss"] = {**train.get("loss", {}), "offset_weight": OFFSET_WEIGHT}
     return train
 
 
@@ -98,7 +123,8 @@ def train_variant(args) -> None:
     """Child process: train one variant into ``--workdir`` (the data set is already cached)."""
     from smdjax.dense import train as train_lib
 
-    train = variant_config(_load_config(args.config), args.variant, args.smoke, args.set)
+    overrides = args.set + variant_overrides(args.variant, args.variant_set)
+    train = variant_config(_load_config(args.config), args.variant, args.smoke, overrides)
     stages = list(train_lib.STAGES)
     if args.init_from is not None:  # the trained model stands in for the distilled one
         start = args.workdir / "distill" / "model"
@@ -206,6 +232,8 @@ def main():
     p.add_argument("--variant", default=None, help=argparse.SUPPRESS)  # child process
     p.add_argument("--smoke", action="store_true", help="tiny data and a few steps (CPU check)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override train.KEY (YAML value)")
+    p.add_argument("--variant-set", action="append", default=[], metavar="VARIANT:KEY=VALUE",
+                   help="override train.KEY for one variant only (after --set)")  # fmt: skip
     p.add_argument("--dev-eval", action=argparse.BooleanOptionalAction, default=True,
                    help="evaluate every stage on the run's own development test sets")  # fmt: skip
     p.add_argument("--speed", action=argparse.BooleanOptionalAction, default=True, help="time embed after training")
@@ -222,7 +250,18 @@ def main():
     t_job = time.time()
     variants = args.variants.split(",")
     try:  # every variant's config checked before any data is made
-        trains = {v: variant_config(_load_config(args.config), v, args.smoke, args.set) for v in variants}
+        if len(set(variants)) != len(variants):
+            raise ValueError(f"--variants {args.variants}: a variant named twice (label one: offset,offset-w3)")
+        unused = {i.partition(":")[0] for i in args.variant_set} - set(variants)
+        if unused:
+            raise ValueError(f"--variant-set names {sorted(unused)}, not in --variants {variants}")
+        trains = {
+            v: variant_config(_load_config(args.config), v, args.smoke, args.set + variant_overrides(v, args.variant_set))
+            for v in variants
+        }
+        data_cfgs = {json.dumps(t["data"], sort_keys=True) for t in trains.values()}
+        if len(data_cfgs) != 1:
+            raise ValueError("the variants share one data set: --variant-set may not change train.data")
         data_cfg = [train_lib.train_config_from_dict(t) for t in trains.values()][0].data
         if args.init_from is not None:
             check_init_from(args.init_from, {v: train_lib.train_config_from_dict(t) for v, t in trains.items()})
@@ -248,7 +287,8 @@ def main():
             ]
             + (["--smoke"] if args.smoke else [])
             + ([f"--init-from={args.init_from}"] if args.init_from is not None else [])
-            + [f"--set={o}" for o in args.set],
+            + [f"--set={o}" for o in args.set]
+            + [f"--variant-set={o}" for o in args.variant_set],
             env=env,
         )  # fmt: skip
         for v in variants

@@ -36,3 +36,16 @@ def test_init_from_accepts_the_same_network_and_names_what_differs():
         job.check_init_from(OFFSET_CHECKPOINT, {"xyz": _config("xyz")})
     with pytest.raises(ValueError, match="--init-from .*no_such_model"):
         job.check_init_from(OFFSET_CHECKPOINT.parent / "no_such_model", {"offset": _config("offset")})
+
+
+def test_labelled_variants_of_one_kind_take_their_own_overrides_over_the_kinds_defaults():
+    sets = ["offset-w3:loss.offset_weight=3", "offset-w3:finetune.learning_rate=0.0001", "offset:loss.co_weight=2"]
+    plain = _config("offset", job.variant_overrides("offset", sets))
+    heavy = _config("offset-w3", job.variant_overrides("offset-w3", sets))
+    assert plain.loss.offset_weight == job.OFFSET_WEIGHT and plain.loss.co_weight == 2
+    assert heavy.loss.offset_weight == 3 and heavy.finetune.learning_rate == pytest.approx(1e-4)
+    assert heavy.student_network.layer_offset and heavy.loss.co_weight == plain.loss.co_weight / 2
+    with pytest.raises(ValueError, match="known kinds"):
+        job.variant_base("offsets-w3")
+    with pytest.raises(ValueError, match="VARIANT:KEY=VALUE"):
+        job.variant_overrides("offset", ["loss.offset_weight=3"])

@@ -53,7 +53,7 @@ python experiments/dense_gpu_job.py --config $CONFIG --out /tmp/dj/job --workdir
   > /tmp/dj/logs/job.log 2>&1
 echo "job rc=\$? at \$(( \$(date +%s) - t0 )) s" >> /tmp/dj/logs/times.txt
 for v in \$(echo $VARIANTS | tr , ' '); do
-  h=$HIDDEN; if [ \$h = auto ]; then if [ \$v = offset ]; then h=offset; else h=surface; fi; fi
+  h=$HIDDEN; if [ \$h = auto ]; then if [ \${v%%-*} = offset ]; then h=offset; else h=surface; fi; fi   # offset-w3: kind offset
   ([ "$SKIP_CAL" = 1 ] || python experiments/dense_calibrate.py --checkpoint /tmp/dj/run/\$v/finetune/model --seeds $CAL_SEEDS --hidden \$h $CAL_ARGS \
      > /tmp/dj/logs/calibrate_\$v.log 2>&1
    [ "$SKIP_HELDOUT" = 1 ] || python experiments/eval_dense.py checkpoint=/tmp/dj/run/\$v/finetune/model output=/tmp/dj/job/heldout_\$v.json progress=false hidden=\$h $EVAL_ARGS \
