@@ -255,10 +255,10 @@ def main():
         unused = {i.partition(":")[0] for i in args.variant_set} - set(variants)
         if unused:
             raise ValueError(f"--variant-set names {sorted(unused)}, not in --variants {variants}")
-        trains = {
-            v: variant_config(_load_config(args.config), v, args.smoke, args.set + variant_overrides(v, args.variant_set))
-            for v in variants
-        }
+        config = _load_config(args.config)
+        trains = {}
+        for v in variants:
+            trains[v] = variant_config(config, v, args.smoke, args.set + variant_overrides(v, args.variant_set))
         data_cfgs = {json.dumps(t["data"], sort_keys=True) for t in trains.values()}
         if len(data_cfgs) != 1:
             raise ValueError("the variants share one data set: --variant-set may not change train.data")
