@@ -16,6 +16,7 @@ import numpy as np
 
 
 def main():
+    from smdjax.dense.keypoint_eval import HIDDEN_FROM
     from smdjax.dense.matching import HIDDEN_RULES
 
     p = argparse.ArgumentParser(description=__doc__)
@@ -28,7 +29,7 @@ def main():
         help="placement of keypoints hidden in the demonstration "
         "(transfer_keypoints(hidden=...)); the calibration holds for that placement",
     )
-    p.add_argument("--hidden-from", default="cloud", choices=("cloud", "mesh"),
+    p.add_argument("--hidden-from", default="cloud", choices=HIDDEN_FROM,
                    help="which demonstration keypoints count as hidden (KeypointEvalConfig.hidden_from)")  # fmt: skip
     p.add_argument("--yaw-views", nargs="*", type=float, default=[], metavar="DEG",
                    help="yaw views averaged in every embedding (embed_batch(yaw_views_deg=...))")  # fmt: skip

@@ -646,6 +646,40 @@ def hidden_by_surface(vertices, faces, points, viewpoints, tol: float = HIDDEN_S
     return hidden
 
 
+#: :func:`covered_by_other_layer`: the observed points nearest a keypoint that vote on its layer.
+LAYER_VOTE_POINTS = 8
+
+
+def covered_by_other_layer(
+    cloud_layers, cloud, keypoint_layers, keypoints, count: int = LAYER_VOTE_POINTS
+) -> np.ndarray:
+    """``(K,)`` bool: most of the ``count`` observed points nearest each keypoint lie on another layer.
+
+    Used, like :func:`hidden_by_surface`, on an object the caller knows (the demonstration's own
+    cloth, whose particles carry template layers): a keypoint on a bag's bottom layer at its open
+    edge sees the cameras past the top layer's edge a few millimetres above it, so the ray test
+    counts it as seen, while the surface observed around it is the top layer's, which moves away
+    from it when the opening is lifted.
+
+    Args:
+      cloud_layers: ``(N,)`` the layer coordinate in ``[0, 1]`` of every observed point (its nearest
+        particle's third template coordinate: 0 / 1 on the bottom / top layer of the procedural
+        families, the normalised height on a user mesh); two points more than 0.5 apart lie on
+        different layers. cloud: ``(N, 3)`` [m]; keypoint_layers: ``(K,)`` the same for the
+        keypoints; keypoints: ``(K, 3)`` [m]; count: observed points that vote (fewer when the
+        cloud has fewer).
+    """
+    cloud = np.asarray(cloud, np.float64).reshape(-1, 3)
+    keypoints = np.asarray(keypoints, np.float64).reshape(-1, 3)
+    if cloud.shape[0] == 0:
+        return np.zeros(keypoints.shape[0], bool)
+    d = np.linalg.norm(keypoints[:, None, :] - cloud[None, :, :], axis=-1)
+    nearest = np.argsort(d, axis=1)[:, : min(count, cloud.shape[0])]
+    layers = np.asarray(cloud_layers, np.float64).reshape(-1)
+    other = np.abs(layers[nearest] - np.asarray(keypoint_layers, np.float64).reshape(-1, 1)) > 0.5
+    return other.mean(axis=1) > 0.5
+
+
 def rigid_mesh(scene, rigid_pose: np.ndarray) -> SceneMesh:
     """The rigid body's camera mesh (:data:`RIGID_ID`, world frame) at ``rigid_pose (7,)``
     ``[px, py, pz, qx, qy, qz, qw]``: its body-frame mesh moved by the pose (the first of :func:`scene_meshes`)."""

@@ -175,3 +175,11 @@ def test_the_demonstration_is_observed_once_for_every_evaluation():
     )
     assert by_cloud.source_hidden is None
     np.testing.assert_array_equal(by_cloud.cloud, shown.cloud)  # same draws, same filter
+    by_layers = K.observe_demonstration(
+        "peanuts", dataclasses.replace(cfg, hidden_from="layers"), np.random.default_rng(0)
+    )
+    extra = by_layers.source_hidden & ~by_layers.under
+    assert np.all(by_layers.source_hidden[by_layers.under]) and extra.any()
+    # the bottom layer's keypoints at the open edge, where the cameras see the top layer's edge
+    template = np.asarray(by_layers.instance.deformable_template)[np.asarray(by_layers.instance.deformable_skeleton)]
+    assert np.all(template[extra, 2] == 0.0) and np.all(template[extra, 0] > 0.9)

@@ -163,15 +163,15 @@ def test_offset_loss_enters_the_3d_stage_and_needs_labels():
         loss(model, batch, jax.random.key(0), cfg=cfg, planar=False, with_c2f=True)
 
 
-@pytest.mark.parametrize(("name", "rule", "views"), [("sim_gpu_offset", "offset", None),
-                                                     ("sim_gpu_offset96", "offset_pooled", "episode")])  # fmt: skip
-def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule(name, rule, views):
+@pytest.mark.parametrize(("name", "rule", "hidden_from", "views"), [("sim_gpu_offset", "offset", "mesh", None),
+                          ("sim_gpu_offset96", "offset_pooled", "layers", "episode")])  # fmt: skip
+def test_shipped_offset_checkpoint_has_the_head_and_its_calibration_rule(name, rule, hidden_from, views):
     from smdjax.dense import checkpoint
 
     model = checkpoint.load_model(name)
     assert model.config.layer_offset
     cal = checkpoint.read_metadata(name)["metadata"]["calibration"]
-    assert cal["hidden_rule"] == rule and cal["hidden_from"] == "mesh" and cal["yaw_views_deg"] == [-10, 0, 10]
+    assert cal["hidden_rule"] == rule and cal["hidden_from"] == hidden_from and cal["yaw_views_deg"] == [-10, 0, 10]
     assert cal.get("views") == views  # recorded since the calibration has a views option
     cloud = np.random.default_rng(0).uniform(-0.2, 0.2, size=(300, 3)).astype(np.float32)
     (emb,), (off,) = M.embed_batch(model, [cloud], with_offsets=True)

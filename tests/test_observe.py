@@ -193,6 +193,25 @@ def _two_sheets(gap):
     return vertices, faces
 
 
+def test_covered_by_other_layer_finds_a_bottom_keypoint_seen_only_past_the_top_layers_edge():
+    from smdjax.observe import covered_by_other_layer
+
+    grid = np.stack(np.meshgrid(np.linspace(-0.1, 0.1, 11), np.linspace(-0.1, 0.1, 11)), -1).reshape(-1, 2)
+    top = np.c_[grid, np.full(len(grid), 0.004)]  # the seen top layer, 20 cm square
+    beyond = np.c_[grid[:, 0] + 0.25, grid[:, 1], np.zeros(len(grid))]  # bottom layer seen where no top covers it
+    cloud = np.concatenate([top, beyond])
+    layers = np.r_[np.ones(len(top)), np.zeros(len(beyond))]
+    keypoints = np.array([[0.1, 0.0, 0.0], [0.25, 0.0, 0.0], [0.1, 0.0, 0.004]])
+    np.testing.assert_array_equal(
+        covered_by_other_layer(layers, cloud, [0.0, 0.0, 1.0], keypoints), [True, False, False]
+    )
+    # continuous layer coordinates (a user mesh's normalised height): within 0.5 is the same layer
+    np.testing.assert_array_equal(
+        covered_by_other_layer(layers * 0.9 + 0.05, cloud, [0.3, 0.3, 0.7], keypoints), [True, False, False]
+    )
+    assert covered_by_other_layer(np.zeros(0), np.zeros((0, 3)), [0.0], keypoints[:1]).shape == (1,)
+
+
 def test_hidden_by_surface_finds_the_bottom_layer_4_mm_under_the_top():
     from smdjax.observe import hidden_by_surface
 

@@ -53,7 +53,9 @@ class KeypointEvalConfig:
     hidden in the demonstration, ``transfer_keypoints(hidden=...)``); hidden_from (which keypoints
     are hidden in the demonstration: ``"cloud"``, farther than 1.5 cm from its observed cloud, or
     ``"mesh"``, behind the demonstration object's own surface from every task camera,
-    :func:`smdjax.observe.hidden_by_surface`: the demonstration is the agent's own object);
+    :func:`smdjax.observe.hidden_by_surface`: the demonstration is the agent's own object, or
+    ``"layers"``, those and the keypoints whose nearest observed points lie on another layer of its
+    cloth, :func:`smdjax.observe.covered_by_other_layer`: a bag's bottom layer at the open edge);
     yaw_views_deg (yaw views averaged in every embedding, ``embed_batch(yaw_views_deg=...)``; empty:
     one view); views (the cameras: ``"episode"``, those of an episode of the task, the default views
     plus the task's own, :func:`smdjax.pipeline.task_cameras`, what the agent sees; or ``"default"``,
@@ -74,7 +76,7 @@ class KeypointEvalConfig:
     voxel: float = 0.0
 
 
-HIDDEN_FROM = ("cloud", "mesh")
+HIDDEN_FROM = ("cloud", "mesh", "layers")
 VIEWS = ("episode", "default")
 
 
@@ -180,7 +182,9 @@ class Demonstration:
     filtered); tool ``(T, 3)`` [m] the tool's observed points in its body frame; keypoints ``(K, 3)``
     [m] the skeleton keypoints; under ``(K,)`` bool, those under another layer of the demonstration's
     own surface from every camera (:func:`smdjax.observe.hidden_by_surface`); source_hidden: ``under``
-    with ``hidden_from="mesh"``, else None (``transfer_keypoints(source_hidden=...)``)."""
+    with ``hidden_from="mesh"``, ``under`` and the keypoints covered by another layer's observed points
+    with ``"layers"`` (:func:`smdjax.observe.covered_by_other_layer`), else None
+    (``transfer_keypoints(source_hidden=...)``)."""
 
     instance: object
     q: np.ndarray
@@ -205,8 +209,14 @@ def observe_demonstration(task: str, cfg: KeypointEvalConfig, rng: np.random.Gen
     cloud = voxel_filter(cfg.voxel)(observe_scene(demo, q, np.asarray(demo.rigid_initial_pose), cameras, rng))
     tool = observe_tool(demo, cameras, rng)
     keypoints = q[np.asarray(demo.deformable_skeleton)]
-    under = obs_lib.hidden_by_surface(q[: demo.scene.cloth.num_particles], demo.scene.cloth.faces, keypoints, centres)
+    n = demo.scene.cloth.num_particles
+    under = obs_lib.hidden_by_surface(q[:n], demo.scene.cloth.faces, keypoints, centres)
     hidden = under if cfg.hidden_from == "mesh" else None
+    if cfg.hidden_from == "layers":  # the template layer of every observed point: its nearest particle's
+        layer = np.asarray(demo.deformable_template)[:, 2]
+        nearest = np.linalg.norm(cloud[:, None, :] - q[None, :n, :], axis=-1).argmin(axis=1)
+        skeleton_layer = layer[np.asarray(demo.deformable_skeleton)]
+        hidden = under | obs_lib.covered_by_other_layer(layer[nearest], cloud, skeleton_layer, keypoints)
     return Demonstration(demo, q, cameras, centres, cloud, tool, keypoints, under, hidden)
 
 

@@ -545,7 +545,10 @@ def transfer_keypoints(
         offset rule).
       source_hidden: optional ``(K,)`` bool, the keypoints known to lie under another layer of the
         source's cloth, when the caller knows the source object (a demonstration's own mesh seen
-        from its cameras: :func:`smdjax.observe.hidden_by_surface`). They are hidden in addition to
+        from its cameras: :func:`smdjax.observe.hidden_by_surface`, and the keypoints whose nearest
+        observed points lie on another layer, :func:`smdjax.observe.covered_by_other_layer`, such
+        as a bag's bottom layer at its open edge, which moves with the other layer's seen points
+        otherwise). They are hidden in addition to
         those farther than :data:`HIDDEN_TOL` from every source point (which misses a flat bag's
         bottom layer, 4 mm under the seen top), and either offset rule places them on the other
         layer without the :func:`under_seen_layer` test (which the far ones need: they may lie

@@ -11,7 +11,8 @@
 # "offset" or "offset_pooled" (models with the layer-offset head). hidden_from: which demonstration
 # keypoints count as hidden: "cloud" (farther than 1.5 cm from the demonstration's observed cloud) or
 # "mesh" (behind the demonstration object's own surface from every task camera; catches a flat bag's
-# bottom layer 4 mm under the top). yaw_views_deg: yaw angles [deg] of the views of every cloud whose
+# bottom layer 4 mm under the top) or "layers" (those and the keypoints whose nearest observed points lie
+# on another layer of the demonstration's cloth: a bag's bottom layer at its open edge). yaw_views_deg: yaw angles [deg] of the views of every cloud whose
 # embeddings are averaged (e.g. [-10, 0, 10]; [] one view). voxel: edge [m] of the voxel filter of the
 # deformable's clouds before the dense model (0: none).
 # views: the cameras, "episode" (the default views plus the task's own, what the agent sees) or "default"
