@@ -66,6 +66,15 @@ def test_few_steps_lower_the_loss(tiny_dataset, tmp_path):
     assert loaded.config == TWO_LEVEL
     meta = checkpoint.read_metadata(tmp_path / "fixed" / "model")
     assert meta["metadata"]["steps"] == 12
+    assert not (tmp_path / "fixed" / "latest").exists()  # checkpoint_every beyond the run: no partial export
+
+
+def test_a_partial_export_follows_every_checkpoint(tiny_dataset, tmp_path):
+    _fixed_run(tiny_dataset, tmp_path, steps=5, checkpoint_every=2)
+    meta = checkpoint.read_metadata(tmp_path / "fixed" / "latest")["metadata"]
+    assert meta["partial"] is True and meta["steps"] == 4 and meta["planned_steps"] == 5
+    assert checkpoint.load_model(tmp_path / "fixed" / "latest").config == TWO_LEVEL  # checksum checked
+    assert "partial" not in checkpoint.read_metadata(tmp_path / "fixed" / "model")["metadata"]
 
 
 @pytest.mark.slow

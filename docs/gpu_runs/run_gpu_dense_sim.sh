@@ -10,8 +10,9 @@
 #   carry [.gpu-e1]: mkdir -p /tmp/p && cp .gpu-e1/part0* /tmp/p/     (and .gpu-e2, .gpu-e3 the same way)
 #   carry [.gpu-e4]: bash docs/gpu_runs/run_gpu_dense_sim.sh          (then again, to collect, until ALL DONE)
 # The first call starts everything detached (setsid); every call waits up to CALL_S seconds and returns what exists
-# so far: $OUT/dense.tgz (logs, JSON) and, once trained, $OUT/<variant>.tar (every stage's exported model, the
-# fine-tuned one with its calibration). SIM_SEEDS must match the config's train.data.sim_seeds (JOB_ARGS="--set
+# so far: $OUT/dense.tgz (logs, JSON), while a stage trains $OUT/<variant>-<stage>-latest.tar (its partial export of
+# the last checkpoint, smdjax.dense.train.run_stage: what is left if the machine is taken back before the end) and,
+# once trained, $OUT/<variant>.tar (every stage's exported model, the fine-tuned one with its calibration). SIM_SEEDS must match the config's train.data.sim_seeds (JOB_ARGS="--set
 # data.sim_seeds=12 ..." changes it: dense_gpu_job.py's overrides). States simulated beforehand (on another machine,
 # `python -m smdjax.dense.sim_states`) travel in the folder SIM_CARRY (carried; its <config key>/<task>-<seed>.npz
 # are copied into the cache first), so only the missing ones are simulated here. A call carries 64 MiB at most
@@ -70,6 +71,10 @@ end=$(( $(date +%s) + CALL_S ))
 while [ $(date +%s) -lt $end ] && [ ! -f /tmp/dj/all.done ]; do sleep 10; done
 mkdir -p $OUT/d && cp -r /tmp/dj/logs $OUT/d/ && cp /tmp/dj/job/*.json $OUT/d/ 2>/dev/null
 cp /tmp/dj/job/*.tar $OUT/ 2>/dev/null   # <variant>.tar: each stage's exported model, history and loss curve
+for d in /tmp/dj/run/*/*/latest; do   # a stage still running: its latest partial export, in case the machine goes
+  s=$(dirname "$d"); { [ -f "$d/model.json" ] && [ ! -f "$s/model/model.json" ]; } || continue
+  tar cf "$OUT/$(basename "$(dirname "$s")")-$(basename "$s")-latest.tar" -C "$(dirname "$s")" "$(basename "$s")/latest"
+done
 (cd $OUT && tar czf dense.tgz d && rm -rf d)
 echo "elapsed $(( $(date +%s) - $(cat /tmp/dj/t0) )) s"; [ -f /tmp/dj/all.done ] && echo ALL DONE
 cat /tmp/dj/logs/times.txt 2>/dev/null; grep -v "^Failed to import" /tmp/dj/logs/job.log 2>/dev/null | tail -25

@@ -375,8 +375,10 @@ def run_stage(
     ``next_batch()`` gives the next host batch (a dict of numpy arrays). The step is compiled once.
     Orbax checkpoints of ``(params, opt_state)`` are written under ``workdir/name/orbax`` every
     ``checkpoint_every`` steps; a rerun resumes from the latest one (the sampler is replayed so
-    the batches stay the same). At the end the model is exported to ``workdir/name/model``
-    (:func:`smdjax.dense.checkpoint.save_model`) with ``history.json`` and ``loss.png``.
+    the batches stay the same). With each, the model so far is exported to ``workdir/name/latest``
+    (metadata ``"partial": true``), a loadable model that survives a machine taken back mid-run. At
+    the end the model is exported to ``workdir/name/model`` (:func:`smdjax.dense.checkpoint.save_model`)
+    with ``history.json`` and ``loss.png``.
 
     Returns:
       ``(trained model, history)``; history rows hold the step and each loss part.
@@ -444,6 +446,9 @@ def run_stage(
             if (i + 1) % checkpoint_every == 0 and i + 1 < total:
                 manager.save(i + 1, args=ocp.args.StandardSave({"params": params, "opt_state": opt_state}))
                 history_path.write_text(json.dumps(history))
+                partial = {"stage": name, "steps": i + 1, "planned_steps": total, "partial": True,
+                           "seconds": time.time() - t0, **(metadata or {})}  # fmt: skip
+                ckpt_lib.save_model(stage_dir / "latest", nnx.merge(graphdef, params), partial)
         manager.wait_until_finished()
     trained = nnx.merge(graphdef, params)
     history_path.write_text(json.dumps(history))
