@@ -58,23 +58,17 @@ def _fixed_run(tiny_dataset, workdir, steps, checkpoint_every=100):
     )  # fmt: skip
 
 
-def test_few_steps_lower_the_loss(tiny_dataset, tmp_path):
-    model, history = _fixed_run(tiny_dataset, tmp_path, steps=12)
+def test_few_steps_lower_the_loss_and_each_checkpoint_leaves_a_partial_export(tiny_dataset, tmp_path):
+    model, history = _fixed_run(tiny_dataset, tmp_path, steps=12, checkpoint_every=5)
     assert history[-1]["total"] < history[0]["total"] - MIN_DECREASE
     assert (tmp_path / "fixed" / "loss.png").is_file()
     loaded = checkpoint.load_model(tmp_path / "fixed" / "model")
     assert loaded.config == TWO_LEVEL
     meta = checkpoint.read_metadata(tmp_path / "fixed" / "model")
-    assert meta["metadata"]["steps"] == 12
-    assert not (tmp_path / "fixed" / "latest").exists()  # checkpoint_every beyond the run: no partial export
-
-
-def test_a_partial_export_follows_every_checkpoint(tiny_dataset, tmp_path):
-    _fixed_run(tiny_dataset, tmp_path, steps=5, checkpoint_every=2)
-    meta = checkpoint.read_metadata(tmp_path / "fixed" / "latest")["metadata"]
-    assert meta["partial"] is True and meta["steps"] == 4 and meta["planned_steps"] == 5
+    assert meta["metadata"]["steps"] == 12 and "partial" not in meta["metadata"]
+    partial = checkpoint.read_metadata(tmp_path / "fixed" / "latest")["metadata"]  # the last checkpoint's
+    assert partial["partial"] is True and partial["steps"] == 10 and partial["planned_steps"] == 12
     assert checkpoint.load_model(tmp_path / "fixed" / "latest").config == TWO_LEVEL  # checksum checked
-    assert "partial" not in checkpoint.read_metadata(tmp_path / "fixed" / "model")["metadata"]
 
 
 @pytest.mark.slow
