@@ -120,10 +120,7 @@ def main():
     shown = K.observe_demonstration(a.task, cfg, rng)  # the evaluation's draws, in its order: its clouds
     demo, dq, cams, centres = shown.instance, shown.q, shown.cameras, shown.centres
     src, kps, under, known = shown.cloud, shown.keypoints, shown.under, shown.source_hidden
-    n_demo = demo.scene.cloth.num_particles
-    # each observed demonstration point's layer: that of its nearest particle
-    nearest = np.linalg.norm(src[:, None] - dq[None, :n_demo], axis=-1).argmin(1)
-    layers = np.asarray(demo.deformable_template)[nearest, 2]
+    n_demo, layers = demo.scene.cloth.num_particles, shown.cloud_layers
     columns = ["model"] + (["true target offsets"] if offsets else []) + ["perfect matches", "nearest observed point"]
     rows = []  # (kind, [ok (K,) per column], (mean offset error, mean true offset) [m] or None)
     for seed in a.seeds:

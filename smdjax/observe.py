@@ -657,9 +657,9 @@ def covered_by_other_layer(
 
     Used, like :func:`hidden_by_surface`, on an object the caller knows (the demonstration's own
     cloth, whose particles carry template layers): a keypoint on a bag's bottom layer at its open
-    edge sees the cameras past the top layer's edge a few millimetres above it, so the ray test
-    counts it as seen, while the surface observed around it is the top layer's, which moves away
-    from it when the opening is lifted.
+    edge is in the cameras' sight past the top layer's edge a few millimetres above it, so the ray
+    test counts it as seen, while the surface observed around it is the top layer's, which moves
+    away from it when the opening is lifted.
 
     Args:
       cloud_layers: ``(N,)`` the layer coordinate in ``[0, 1]`` of every observed point (its nearest

@@ -167,6 +167,7 @@ def test_the_demonstration_is_observed_once_for_every_evaluation():
     shown = K.observe_demonstration("peanuts", cfg, np.random.default_rng(0))
     assert shown.cloud.shape[1] == 3 and shown.tool.shape[1] == 3
     assert shown.keypoints.shape == (shown.under.shape[0], 3) and shown.under.any()
+    assert shown.cloud_layers.shape == shown.cloud.shape[:1] and set(np.unique(shown.cloud_layers)) == {0.0, 1.0}
     np.testing.assert_array_equal(shown.source_hidden, shown.under)
     unfiltered = K.observe_demonstration("peanuts", dataclasses.replace(cfg, voxel=0.0), np.random.default_rng(0))
     assert unfiltered.source_hidden is not None and unfiltered.cloud.shape[0] > shown.cloud.shape[0]

@@ -12,8 +12,9 @@
 # The first call starts everything detached (setsid); every call waits up to CALL_S seconds and returns what exists
 # so far: $OUT/dense.tgz (logs, JSON), while a stage trains $OUT/<variant>-<stage>-latest.tar (its partial export of
 # the last checkpoint, smdjax.dense.train.run_stage: what is left if the machine is taken back before the end) and,
-# once trained, $OUT/<variant>.tar (every stage's exported model, the fine-tuned one with its calibration). SIM_SEEDS must match the config's train.data.sim_seeds (JOB_ARGS="--set
-# data.sim_seeds=12 ..." changes it: dense_gpu_job.py's overrides). States simulated beforehand (on another machine,
+# once trained, $OUT/<variant>.tar (every stage's exported model, the fine-tuned one with its calibration).
+# SIM_SEEDS must match the config's train.data.sim_seeds (JOB_ARGS="--set data.sim_seeds=12 ..." changes it:
+# dense_gpu_job.py's overrides). States simulated beforehand (on another machine,
 # `python -m smdjax.dense.sim_states`) travel in the folder SIM_CARRY (carried; its <config key>/<task>-<seed>.npz
 # are copied into the cache first), so only the missing ones are simulated here. A call carries 64 MiB at most
 # (the tree included): with many states, copy them in a call of their own first (carry [.gpu-sim]:

@@ -179,7 +179,8 @@ class Demonstration:
 
     Attributes: instance (the task instance ``demo_seed``, at rest); q ``(P, 3)`` [m] its particles;
     cameras; centres ``(C, 3)`` [m]; cloud ``(N, 3)`` [m] the deformable's observed cloud (voxel
-    filtered); tool ``(T, 3)`` [m] the tool's observed points in its body frame; keypoints ``(K, 3)``
+    filtered); cloud_layers ``(N,)`` the layer coordinate of every cloud point (its nearest particle's
+    third template coordinate); tool ``(T, 3)`` [m] the tool's observed points in its body frame; keypoints ``(K, 3)``
     [m] the skeleton keypoints; under ``(K,)`` bool, those under another layer of the demonstration's
     own surface from every camera (:func:`smdjax.observe.hidden_by_surface`); source_hidden: ``under``
     with ``hidden_from="mesh"``, ``under`` and the keypoints covered by another layer's observed points
@@ -191,6 +192,7 @@ class Demonstration:
     cameras: tuple
     centres: np.ndarray
     cloud: np.ndarray
+    cloud_layers: np.ndarray
     tool: np.ndarray
     keypoints: np.ndarray
     under: np.ndarray
@@ -210,14 +212,14 @@ def observe_demonstration(task: str, cfg: KeypointEvalConfig, rng: np.random.Gen
     tool = observe_tool(demo, cameras, rng)
     keypoints = q[np.asarray(demo.deformable_skeleton)]
     n = demo.scene.cloth.num_particles
+    layer = np.asarray(demo.deformable_template)[:, 2]
+    cloud_layers = layer[np.linalg.norm(cloud[:, None, :] - q[None, :n, :], axis=-1).argmin(axis=1)]
     under = obs_lib.hidden_by_surface(q[:n], demo.scene.cloth.faces, keypoints, centres)
     hidden = under if cfg.hidden_from == "mesh" else None
-    if cfg.hidden_from == "layers":  # the template layer of every observed point: its nearest particle's
-        layer = np.asarray(demo.deformable_template)[:, 2]
-        nearest = np.linalg.norm(cloud[:, None, :] - q[None, :n, :], axis=-1).argmin(axis=1)
+    if cfg.hidden_from == "layers":
         skeleton_layer = layer[np.asarray(demo.deformable_skeleton)]
-        hidden = under | obs_lib.covered_by_other_layer(layer[nearest], cloud, skeleton_layer, keypoints)
-    return Demonstration(demo, q, cameras, centres, cloud, tool, keypoints, under, hidden)
+        hidden = under | obs_lib.covered_by_other_layer(cloud_layers, cloud, skeleton_layer, keypoints)
+    return Demonstration(demo, q, cameras, centres, cloud, cloud_layers, tool, keypoints, under, hidden)
 
 
 def _fps_rows(points: np.ndarray, count: int) -> np.ndarray:
